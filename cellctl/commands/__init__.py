@@ -1,0 +1,1 @@
+"""One module per `cellctl` subcommand: `register(subparsers, parent)` adds it."""

@@ -1,0 +1,153 @@
+"""Collapse a slice's scattered points into a robust 1-D cross-section above the substrate.
+
+A slice is 2.5 mm long, so its points are many noisy looks at one cross-section. Binning
+across the bead turns N points into a few dozen weighted samples, which is what makes the
+model fit cheap whatever the camera resolution. Wild points (flying pixels, glints) are
+screened against their bin's median before any mean is taken. The substrate is found on the
+bins: the lower envelope (the bead is always above it), fitted as a line across the bead
+(slope = tilt across travel, offset = height error). Tilt along travel changes the height by
+under 0.05 mm inside a 2.5 mm slice and averages out in the bins.
+
+Written for few numpy calls: at 150 points each call costs more than its arithmetic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True, slots=True)
+class Profile1D:
+    """Bin samples sorted by x: mean position, mean height above substrate, point count."""
+
+    x: np.ndarray
+    h: np.ndarray
+    w: np.ndarray
+    bin_width: float
+
+    def __len__(self) -> int:
+        return int(self.x.size)
+
+
+@dataclass(frozen=True, slots=True)
+class CrossSection:
+    profile: Profile1D
+    slope: float  # substrate dz/dx
+    offset: float  # substrate z at x = 0
+    sigma: float  # depth noise of one point, from the substrate bins' scatter
+    h: np.ndarray  # per-point height above the substrate
+    keep: np.ndarray  # per-point: survived the wild-point screen
+    substrate: np.ndarray  # per-bin (of `profile`): used for the substrate line
+
+
+def cross_section(
+    x: np.ndarray,
+    z: np.ndarray,
+    bin_width: float,
+    *,
+    clip_sigmas: float = 4.0,
+    clip_floor: float = 0.3,
+) -> CrossSection:
+    x0 = float(x.min())
+    b = ((x - x0) * (1.0 / bin_width)).astype(np.intp)
+    nb = int(b.max()) + 1
+    counts = np.bincount(b, minlength=nb)
+    starts = np.cumsum(counts) - counts
+    order = np.lexsort((z, b))
+    med = z[order[np.minimum(starts + counts // 2, b.size - 1)]]
+    dev = np.abs(z - med[b])
+    sigma_w = MAD_TO_SIGMA * float(np.partition(dev, dev.size // 2)[dev.size // 2])
+    # A bin straddling a steep wall keeps both its high and low points (they carry the wall's
+    # sub-bin position): its tolerance grows by the step to its occupied neighbours. Only
+    # isolated spikes go.
+    occ = np.flatnonzero(counts)
+    tol = np.full(nb, max(clip_sigmas * 1.5 * sigma_w, clip_floor))
+    if occ.size > 1:
+        step = np.abs(np.diff(med[occ]))
+        big = np.zeros(occ.size)
+        big[:-1] = step
+        np.maximum(big[1:], step, out=big[1:])
+        tol[occ] += big
+    keep = dev <= tol[b]
+    bk = b[keep]
+    wt = np.bincount(bk, minlength=nb).astype(float)
+    sx = np.bincount(bk, weights=x[keep], minlength=nb)
+    sz = np.bincount(bk, weights=z[keep], minlength=nb)
+    ok = wt > 0
+    wt = wt[ok]
+    px, pz = sx[ok] / wt, sz[ok] / wt
+    slope, offset, sub, sigma = _substrate_line(px, pz, wt)
+    ph = pz - (slope * px + offset)
+    h = z - (slope * x + offset)
+    prof = Profile1D(x=px, h=ph, w=wt, bin_width=bin_width)
+    return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep,
+                        substrate=sub)
+
+
+def rebin(cs: CrossSection, x: np.ndarray, bin_width: float) -> CrossSection:
+    """The same heights binned at new positions (after de-yawing); the substrate and the
+    screen are kept, so this costs a few bincounts, not a second cross-section."""
+    keep = cs.keep
+    xk = x[keep]
+    b = ((xk - float(xk.min())) * (1.0 / bin_width)).astype(np.intp)
+    wt = np.bincount(b).astype(float)
+    sx = np.bincount(b, weights=xk)
+    sh = np.bincount(b, weights=cs.h[keep])
+    ok = wt > 0
+    wt = wt[ok]
+    prof = Profile1D(x=sx[ok] / wt, h=sh[ok] / wt, w=wt, bin_width=bin_width)
+    sub = np.abs(prof.h) < 3.5 * cs.sigma / np.sqrt(wt)
+    return CrossSection(profile=prof, slope=cs.slope, offset=cs.offset, sigma=cs.sigma, h=cs.h,
+                        keep=keep, substrate=sub)
+
+
+def _substrate_line(
+    xb: np.ndarray, zb: np.ndarray, wb: np.ndarray, seed_quantile: float = 0.15,
+    seed_band: float = 1.0,
+) -> tuple[float, float, np.ndarray, float]:
+    """Weighted line through the bins on the lower envelope.
+
+    Seeded at a low quantile of the bin heights, then iterated: bins clearly above the line,
+    and their neighbours, are excluded (a bead's foot rises out of the noise gradually and
+    would otherwise tilt the line towards it). Returns slope, offset, the substrate-bin mask
+    and the noise of one point (bin residual scatter times sqrt(count))."""
+    n = zb.size
+    k = min(int(seed_quantile * n), n - 1)
+    seed = float(np.partition(zb, k)[k])
+    sel = np.abs(zb - seed) < seed_band
+    sqw = np.sqrt(wb)
+    slope, offset, s = 0.0, seed, 1.0
+    for _ in range(2):
+        slope, offset = weighted_line(xb, zb, wb * sel)
+        r = (zb - (slope * xb + offset)) * sqw
+        ar = np.abs(r[sel])
+        if ar.size == 0:
+            break
+        s = max(MAD_TO_SIGMA * float(np.partition(ar, ar.size // 2)[ar.size // 2]), 1e-4)
+        new = np.abs(r) < 3.5 * s
+        raised = np.flatnonzero(r > 5.0 * s)
+        if raised.size:
+            new[max(int(raised[0]) - 3, 0) : int(raised[-1]) + 4] = False
+        if np.count_nonzero(new) < 2:
+            break
+        sel = new
+    return slope, offset, sel, s
+
+
+def weighted_line(x: np.ndarray, z: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    """Least-squares z = slope * x + offset with weights w (zero weights drop a sample)."""
+    sw = float(w.sum())
+    if sw <= 0:
+        return 0.0, float(z.min())
+    wx = w * x
+    mx = float(wx.sum()) / sw
+    mz = float(np.dot(w, z)) / sw
+    sxx = float(np.dot(wx, x)) - sw * mx * mx
+    if sxx <= 1e-12 * max(sw, 1.0):
+        return 0.0, mz
+    slope = (float(np.dot(wx, z)) - sw * mx * mz) / sxx
+    return slope, mz - slope * mx

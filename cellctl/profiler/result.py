@@ -1,0 +1,53 @@
+"""What the profiler returns for one slice."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+Fill = Literal["under", "normal", "over", "single"]
+
+
+@dataclass(frozen=True, slots=True)
+class SliceProfile:
+    """Geometry of one bead slice, in the bead frame (x across, y along travel, z up), in mm.
+
+    When `ok` is false the geometry fields are None and `reason` says why: the profiler never
+    reports a made-up width.
+    """
+
+    ok: bool
+    reason: str | None = None
+    width_mm: float | None = None
+    height_mm: float | None = None
+    mean_height_mm: float | None = None
+    centre_mm: float | None = None
+    left_edge_mm: float | None = None
+    right_edge_mm: float | None = None
+    area_mm2: float | None = None
+    fill: Fill | None = None
+    fill_ratio: float | None = None
+    neighbour_side: Literal["left", "right"] | None = None
+    neighbour_centre_mm: float | None = None
+    y_mm: float | None = None
+    method: str = "fit"
+    shape: str | None = None
+    yaw_deg: float | None = None
+    residual_mm: float | None = None
+    n_points: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: floats rounded to micrometres, never NaN (None becomes null)."""
+        out = asdict(self)
+        extra = out.pop("extra")
+        for key, value in list(out.items()):
+            if isinstance(value, float):
+                out[key] = round(value, 4) if math.isfinite(value) else None
+        out.update(extra)
+        return out
+
+
+def failed(reason: str, *, method: str, n_points: int = 0, y_mm: float | None = None) -> SliceProfile:
+    return SliceProfile(ok=False, reason=reason, method=method, n_points=n_points, y_mm=y_mm)

@@ -1,0 +1,287 @@
+"""Find the bead in a cross-section profile: its crest, rough extent, and its neighbour.
+
+"This bead" is the raised region whose crest is nearest the bead axis (x = 0 in the bead
+frame, or a caller's hint). The neighbour is the nearest other crest. Between them, the
+lowest point of the surface (located to sub-bin precision on the second derivative, as the
+thesis proposed with the LoG) decides the fill state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl.profiler.binning import Profile1D
+
+_SMOOTH = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0  # binomial ~ Gaussian, sigma = 1 bin
+
+
+@dataclass(frozen=True, slots=True)
+class Neighbour:
+    side: int  # -1: left (smaller x), +1: right
+    crest_x: float
+    crest_h: float
+    valley_x: float
+    valley_h: float
+    touching: bool  # the surface between the crests never returns to the substrate
+    plateau: bool  # found as a plateau/shoulder, not as a separate crest
+
+
+@dataclass(frozen=True, slots=True)
+class Segmentation:
+    crest_index: int
+    crest_x: float
+    crest_h: float
+    rough_left: float  # outermost positions still clearly above the substrate
+    rough_right: float
+    window_left: float  # x-range of samples that belong to this bead (fit window)
+    window_right: float
+    threshold: float
+    neighbour: Neighbour | None
+
+
+def smooth(h: np.ndarray) -> np.ndarray:
+    if h.size < 5:
+        return h.copy()
+    padded = np.concatenate([h[:1], h[:1], h, h[-1:], h[-1:]])
+    return np.convolve(padded, _SMOOTH, mode="valid")
+
+
+def find_peaks(h: np.ndarray, min_height: float, min_prominence: float) -> list[int]:
+    """Indices of local maxima at least `min_height` high that stand `min_prominence` above
+    the higher of the two lowest points separating them from any higher ground."""
+    n = h.size
+    # Candidates: the highest point within two bins either side (noise on a crest makes many
+    # tiny local maxima; this keeps one per crest before the prominence walk).
+    pad = np.concatenate(([-np.inf, -np.inf], h, [-np.inf, -np.inf]))
+    local = np.maximum(np.maximum(pad[:-4], pad[1:-3]), np.maximum(pad[3:-1], pad[4:]))
+    cand = np.flatnonzero((h > local) & (h >= min_height)).tolist()
+    if not cand:
+        return []
+    vals = h.tolist()
+    out = []
+    for i in cand:
+        hi = vals[i]
+        left_min = hi
+        j = i - 1
+        while j >= 0 and vals[j] <= hi:
+            left_min = min(left_min, vals[j])
+            j -= 1
+        left_base = left_min if j >= 0 else left_min  # open end: the lowest point reached
+        right_min = hi
+        j = i + 1
+        while j < n and vals[j] <= hi:
+            right_min = min(right_min, vals[j])
+            j += 1
+        right_base = right_min
+        if hi - max(left_base, right_base) >= min_prominence:
+            out.append(i)
+    return out
+
+
+def _crest(
+    x: np.ndarray, hs: np.ndarray, i: int, tol: float
+) -> tuple[int, float, float, int, int]:
+    """A crest is a point, or the middle of a flat top (a box-like bead, a plateau).
+    Returns its index, position and height, and the index range of the top."""
+    top = float(hs[i]) - tol
+    vals = hs.tolist()
+    lo = i
+    while lo > 0 and vals[lo - 1] >= top:
+        lo -= 1
+    hi = i
+    while hi < len(vals) - 1 and vals[hi + 1] >= top:
+        hi += 1
+    if hi - lo >= 3:
+        mid = (lo + hi) // 2
+        return mid, 0.5 * float(x[lo] + x[hi]), float(max(vals[lo : hi + 1])), lo, hi
+    cx, ch = _vertex(x, hs, i)
+    return i, cx, ch, lo, hi
+
+
+def _vertex(x: np.ndarray, h: np.ndarray, i: int) -> tuple[float, float]:
+    """Sub-bin extremum: vertex of the parabola through bins i-1, i, i+1 (clamped to them)."""
+    if i <= 0 or i >= x.size - 1:
+        return float(x[i]), float(h[i])
+    x0, x1, x2 = x[i - 1], x[i], x[i + 1]
+    h0, h1, h2 = h[i - 1], h[i], h[i + 1]
+    # Fit h = A (x-x1)^2 + B (x-x1) + C through three points.
+    d0, d2 = float(x0 - x1), float(x2 - x1)
+    e0, e2 = float(h0 - h1), float(h2 - h1)
+    den = d0 * d2 * (d0 - d2)
+    if den == 0:
+        return float(x1), float(h1)
+    A = (e0 * d2 - e2 * d0) / den
+    B = (e2 * d0 * d0 - e0 * d2 * d2) / den
+    if A == 0:
+        return float(x1), float(h1)
+    dx = min(max(-B / (2 * A), d0), d2)
+    return float(x1) + dx, float(h1) + B * dx + A * dx * dx
+
+
+def segment(
+    prof: Profile1D,
+    sigma: float,
+    *,
+    min_bead_height: float,
+    expected_centre: float = 0.0,
+    neighbour_hint: float | None = None,
+) -> Segmentation | str:
+    """Locate this bead and its neighbour; a string return is the reason there is no bead."""
+    x, h = prof.x, prof.h
+    n = x.size
+    if n < 5:
+        return f"too few distinct positions across the slice ({n}; need >= 5)"
+    hs = smooth(h)
+    hmax = float(hs.max())
+    if hmax < min_bead_height:
+        return (
+            f"no bead: the surface is flat within {hmax:.2f} mm "
+            f"(a bead must rise at least {min_bead_height:.2f} mm)"
+        )
+    sigma_bin = sigma / math.sqrt(max(float(prof.w.mean()), 1.0))
+    prominence = max(3.0 * sigma_bin, 0.04 * hmax, 0.5 * min_bead_height)
+    peaks = np.array(find_peaks(hs, min_bead_height, prominence), dtype=np.intp)
+    if peaks.size == 0:
+        peaks = np.array([int(np.argmax(hs))])
+    primary = int(peaks[np.argmin(np.abs(x[peaks] - expected_centre))])
+    primary, crest_x, crest_h, top_lo, top_hi = _crest(
+        x, hs, primary, max(4.0 * sigma_bin, 0.05 * float(hs[primary])))
+    peaks = peaks[(peaks < top_lo) | (peaks > top_hi)]
+    threshold = max(4.0 * sigma_bin, 0.06 * crest_h, 0.5 * sigma)
+
+    neighbour = _find_neighbour(x, h, hs, peaks, primary, crest_h, threshold, neighbour_hint)
+    # Rough extent: walk out from the crest while clearly above the substrate, stopping at a
+    # touching neighbour's valley.
+    stop_left, stop_right = 0, n - 1
+    if neighbour is not None:
+        v = int(np.searchsorted(x, neighbour.valley_x))
+        if neighbour.side < 0:
+            stop_left = min(max(v, 0), primary)
+        else:
+            stop_right = max(min(v, n - 1), primary)
+    above = (hs > threshold).tolist()
+    left = primary
+    while left > stop_left and above[left - 1]:
+        left -= 1
+    right = primary
+    while right < stop_right and above[right + 1]:
+        right += 1
+    if neighbour is None:
+        neighbour = _find_plateau(x, hs, primary, left, right, crest_h, expected_centre)
+    rough_left, rough_right = float(x[left]), float(x[right])
+    extent = max(rough_right - rough_left, prof.bin_width)
+    margin = max(0.35 * extent, 4.0 * prof.bin_width)
+    window_left, window_right = rough_left - margin, rough_right + margin
+    if neighbour is not None:
+        if neighbour.plateau:
+            # This bead's own flank on the plateau side is buried: fit only what is visible,
+            # the free flank and a little past the crest.
+            free = crest_x - rough_left if neighbour.side > 0 else rough_right - crest_x
+            cut = crest_x + neighbour.side * 0.6 * free
+        else:
+            cut = neighbour.valley_x
+        if neighbour.side < 0:
+            window_left = max(window_left, cut)
+        else:
+            window_right = min(window_right, cut)
+    return Segmentation(
+        crest_index=primary,
+        crest_x=crest_x,
+        crest_h=crest_h,
+        rough_left=rough_left,
+        rough_right=rough_right,
+        window_left=window_left,
+        window_right=window_right,
+        threshold=threshold,
+        neighbour=neighbour,
+    )
+
+
+def _find_neighbour(
+    x: np.ndarray,
+    h: np.ndarray,
+    hs: np.ndarray,
+    peaks: np.ndarray,
+    primary: int,
+    crest_h: float,
+    threshold: float,
+    hint: float | None,
+) -> Neighbour | None:
+    others = [int(p) for p in peaks if hs[p] >= 0.3 * crest_h]
+    if hint is not None and not others:
+        j = int(np.argmin(np.abs(x - hint)))
+        if hs[j] >= 0.3 * crest_h and j != primary:
+            others = [j]
+    if not others:
+        return None
+    other = min(others, key=lambda p: abs(x[p] - x[primary]))
+    lo, hi = sorted((primary, other))
+    between = slice(lo, hi + 1)
+    j = lo + int(np.argmin(hs[between]))
+    valley_x, valley_h = _valley(x, h, hs, j, lo, hi)
+    ncx, nch = _vertex(x, hs, other)
+    return Neighbour(
+        side=1 if other > primary else -1,
+        crest_x=ncx,
+        crest_h=nch,
+        valley_x=valley_x,
+        valley_h=valley_h,
+        touching=valley_h > threshold,
+        plateau=False,
+    )
+
+
+def _valley(
+    x: np.ndarray, h: np.ndarray, hs: np.ndarray, j: int, lo: int, hi: int
+) -> tuple[float, float]:
+    """Groove bottom between two crests: the second-derivative (LoG) peak near the smoothed
+    minimum locates it; its height is read from the unsmoothed bins there, because smoothing
+    fills narrow grooves (the thesis's complaint about its camera, section 5.1)."""
+    if hi - lo >= 4:
+        curv = np.zeros_like(hs)
+        curv[1:-1] = hs[:-2] - 2 * hs[1:-1] + hs[2:]
+        a, b = max(lo + 1, j - 2), min(hi - 1, j + 2)
+        j = a + int(np.argmax(curv[a : b + 1]))
+        # the minimum of the raw bins around the curvature peak
+        a, b = max(lo, j - 1), min(hi, j + 1)
+        j = a + int(np.argmin(h[a : b + 1]))
+    vx, vh = _vertex(x, h, j)
+    return vx, max(min(vh, float(h[j])), float(h[max(lo, j - 1) : min(hi, j + 1) + 1].min()))
+
+
+def _find_plateau(
+    x: np.ndarray, hs: np.ndarray, primary: int, left: int, right: int, crest_h: float,
+    axis: float,
+) -> Neighbour | None:
+    """A neighbour merged into this bead without any groove: seen from the bead axis, the
+    raised region runs on to one side at nearly crest height three times as far as to the
+    other (overfill: a plateau). A bead a little off the axis does not; milder plateaus need
+    the neighbour's expected position (`neighbour_hint`), which the daemon has from the job."""
+    half_left = axis - float(x[left])
+    half_right = float(x[right]) - axis
+    short, long_side = (half_left, 1) if half_left < half_right else (half_right, -1)
+    longer = max(half_left, half_right)
+    if short <= 0 or longer < 3.0 * short:
+        return None
+    idx = range(primary + 1, right + 1) if long_side > 0 else range(primary - 1, left - 1, -1)
+    far = primary
+    for i in idx:
+        if hs[i] < 0.9 * crest_h:
+            break
+        far = i
+    if abs(float(x[far]) - axis) < 1.2 * short:
+        return None
+    lo, hi = sorted((primary, far))
+    j = lo + int(np.argmin(hs[lo : hi + 1]))
+    return Neighbour(
+        side=long_side,
+        crest_x=float(x[far]),
+        crest_h=float(hs[far]),
+        valley_x=float(x[j]),
+        valley_h=float(hs[j]),
+        touching=True,
+        plateau=True,
+    )
