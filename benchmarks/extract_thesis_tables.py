@@ -37,6 +37,13 @@ def _num(cell: str) -> float | None:
         return None
 
 
+def _col(cols: dict[str, int], label: str, table: str) -> int:
+    for h, k in cols.items():
+        if label.lower() in h.replace(" ", "").lower():
+            return k
+    raise KeyError(f"{table}: no column {label!r} in {list(cols)}")
+
+
 def extract(text: str) -> dict:
     tables: dict[str, dict] = {}
     lines = text.splitlines()
@@ -53,15 +60,9 @@ def extract(text: str) -> dict:
         header = [c.strip() for c in lines[j].strip().strip("|").split("|")]
         cols = {h: k for k, h in enumerate(header)}
 
-        def col(label: str) -> int:
-            for h, k in cols.items():
-                if label.lower() in h.replace(" ", "").lower():
-                    return k
-            raise KeyError(f"{name}: no column {label!r} in {header}")
-
-        c_rw, c_ew = col("RealWidth"), col("EstWidth")
-        c_rh, c_eh = col("RealHeight"), col("EstHeight")
-        c_we = col("WidthError")
+        c_rw, c_ew = _col(cols, "RealWidth", name), _col(cols, "EstWidth", name)
+        c_rh, c_eh = _col(cols, "RealHeight", name), _col(cols, "EstHeight", name)
+        c_we = _col(cols, "WidthError", name)
         rows = []
         j += 2
         while j < len(lines) and lines[j].startswith("|"):

@@ -39,8 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # A command that validates a configuration named on its own command line (check-config)
+    # applies the --set overrides to that file, not to --config.
+    source = getattr(args, "config_from", None)
+    path = getattr(args, source) if source else args.config
     try:
-        settings = load_settings(args.config, args.overrides)
+        settings = load_settings(path, args.overrides)
     except ConfigError as exc:
         print(f"cellctl: {exc}", file=sys.stderr)
         return 2

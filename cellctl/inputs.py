@@ -13,6 +13,8 @@ A bad file raises InputError naming the file, what is wrong and what is expected
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,9 +70,16 @@ def load_cloud(path: str | Path) -> np.ndarray:
 def load_frame(path: str | Path) -> DepthFrame:
     path = Path(path)
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if magic != b"PK\x03\x04":
+        raise InputError(f"{path}: not a .npz depth frame (a .npz is a zip archive of arrays)")
+    try:
         with np.load(path, allow_pickle=False) as data:
             fields = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
         raise InputError(f"{path}: cannot read as a .npz depth frame ({exc})") from None
     missing = [k for k in ("depth", "K", "T_world_camera") if k not in fields]
     if missing:
@@ -83,7 +92,7 @@ def load_frame(path: str | Path) -> DepthFrame:
         if "depth_scale" not in fields:
             raise InputError(f"{path}: integer depth needs depth_scale (metres per unit, "
                              f"e.g. 0.0001 for a D405)")
-        scale = float(np.asarray(fields["depth_scale"]).reshape(-1)[0])
+        scale = _scalar(path, fields["depth_scale"], "depth_scale")
         if not (np.isfinite(scale) and 0 < scale < 1):
             raise InputError(f"{path}: depth_scale {scale!r} must be a positive number of "
                              f"metres per unit below 1")
@@ -93,7 +102,8 @@ def load_frame(path: str | Path) -> DepthFrame:
     else:
         raise InputError(f"{path}: depth has type {depth.dtype}; expected uint16 or float metres")
     K = _matrix(path, fields["K"], (3, 3), "K")
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1.0):
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.array_equal(K[2], [0.0, 0.0, 1.0])
+            and K[1, 0] == 0.0):
         raise InputError(f"{path}: K must be pinhole intrinsics [[fx,0,cx],[0,fy,cy],[0,0,1]] "
                          f"with fx, fy > 0")
     T = _matrix(path, fields["T_world_camera"], (4, 4), "T_world_camera")
@@ -104,24 +114,41 @@ def load_frame(path: str | Path) -> DepthFrame:
                          f"translation, last row 0 0 0 1)")
     travel = None
     if "travel_dir" in fields:
-        travel = np.asarray(fields["travel_dir"], dtype=np.float64).reshape(-1)
+        travel = _floats(path, fields["travel_dir"], "travel_dir").reshape(-1)
         norm = float(np.hypot(*travel[:2])) if travel.size >= 2 else 0.0
         if travel.size != 2 or not np.isfinite(norm) or norm < 1e-6:
             raise InputError(f"{path}: travel_dir must be a non-zero world xy vector, got {travel}")
         travel = travel / norm
     roi = None
     if "roi" in fields:
-        roi = np.asarray(fields["roi"], dtype=np.float64).reshape(-1)
+        roi = _floats(path, fields["roi"], "roi").reshape(-1)
         if roi.size != 4 or not np.all(np.isfinite(roi)) or roi[1] <= roi[0] or roi[3] <= roi[2]:
             raise InputError(f"{path}: roi must be (x_min, x_max, y_min, y_max) in metres with "
                              f"min < max, got {roi}")
-    stamp = float(np.asarray(fields["timestamp"]).reshape(-1)[0]) if "timestamp" in fields else None
+    stamp = _scalar(path, fields["timestamp"], "timestamp") if "timestamp" in fields else None
     return DepthFrame(depth_m=depth_m, K=K, T_world_camera=T, travel_dir=travel, roi=roi,
                       source=str(path), timestamp=stamp)
 
 
+def _scalar(path: Path, value: np.ndarray, name: str) -> float:
+    try:
+        flat = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        flat = np.empty(0)
+    if flat.size != 1 or not np.isfinite(flat[0]):
+        raise InputError(f"{path}: {name} must be one finite number, got {value!r}")
+    return float(flat[0])
+
+
+def _floats(path: Path, value: np.ndarray, name: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: {name} must be numeric, got {value.dtype}") from None
+
+
 def _matrix(path: Path, value: np.ndarray, shape: tuple[int, int], name: str) -> np.ndarray:
-    m = np.asarray(value, dtype=np.float64)
+    m = _floats(path, value, name)
     if m.shape != shape or not np.all(np.isfinite(m)):
         raise InputError(f"{path}: {name} must be a finite {shape[0]}x{shape[1]} matrix, got "
                          f"shape {m.shape}")

@@ -1,10 +1,86 @@
-"""`cellctl calibrate` (being written)."""
+"""`cellctl calibrate plane FRAME.npz`: level the substrate, print the config to paste.
+
+The frame is taken through the *current* camera.plane_correction, and the printed value is
+the new correction composed with it, so calibrating again on a corrected cell converges to
+the identity change instead of undoing the first calibration.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+
+import numpy as np
+
+from cellctl.config import Settings
+from cellctl.inputs import InputError, load_frame
+from cellctl.profiler.frame import deproject
 
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("calibrate", parents=[parent], help="(being written)")
-    p.set_defaults(handler=lambda args, settings: 1)
+    p = sub.add_parser("calibrate", help="calibrate the cell from a frame",
+                       description="Calibrate the cell from recorded depth frames.")
+    kinds = p.add_subparsers(dest="calibration", metavar="WHAT", required=True)
+    plane = kinds.add_parser(
+        "plane", parents=[parent], help="fit the substrate plane and print camera.plane_correction",
+        description="Fit the substrate plane (RANSAC) in a depth frame of bare substrate and "
+        "print the camera.plane_correction that makes it z = 0. Exit 1 if no plane is found, "
+        "2 if the frame cannot be read.")
+    plane.add_argument("frame", metavar="FRAME.npz", help="a depth frame of bare substrate")
+    plane.add_argument("--threshold-mm", type=_positive_float, default=0.5, metavar="MM",
+                       help="largest distance of a substrate point from the plane (default 0.5)")
+    plane.set_defaults(handler=run)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        message = f"expected a number of millimetres, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of millimetres, got {text}")
+    return value
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from cellctl.calibration import fit_substrate_plane  # pulls in Open3D only when used
+
+    try:
+        frame = load_frame(args.frame)
+    except InputError as exc:
+        print(f"cellctl: {exc}", file=sys.stderr)
+        return 2
+    current = np.asarray(settings.camera.plane_correction, dtype=np.float64)
+    points = _to_world(deproject(frame.depth_m, frame.K), current @ frame.T_world_camera)
+    try:
+        fit = fit_substrate_plane(points, distance_threshold_m=args.threshold_mm / 1000.0)
+    except ValueError as exc:
+        print(f"cellctl: {args.frame}: {exc}", file=sys.stderr)
+        return 1
+    print(f"# {args.frame}: substrate plane from {fit.points} points")
+    print(f"#   inliers {fit.inlier_fraction:.1%} within {args.threshold_mm:g} mm, "
+          f"rms {fit.rms_mm:.3f} mm")
+    print(f"#   tilt {fit.tilt_deg:.4f} deg, offset {round(fit.offset_mm, 4) + 0.0:+.4f} mm "
+          "(through the current plane_correction)")
+    print("# paste into the cell configuration (replaces the current value):")
+    print(correction_yaml(fit.correction @ current))
+    return 0
+
+
+def _to_world(points_cam: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    return points_cam @ transform[:3, :3].T + transform[:3, 3]
+
+
+def correction_yaml(matrix: np.ndarray) -> str:
+    """The `camera.plane_correction` block, laid out as in config/sim.yaml."""
+    rows = [f"    - [{', '.join(_yaml_float(v) for v in row)}]" for row in np.asarray(matrix)]
+    return "camera:\n  plane_correction:\n" + "\n".join(rows)
+
+
+def _yaml_float(value: float) -> str:
+    """Round-trip repr that YAML 1.1 also reads as a float (it reads `1e-05` as a string)."""
+    text = repr(float(value))
+    if "e" in text and "." not in text:
+        text = text.replace("e", ".0e", 1)
+    return text

@@ -6,7 +6,7 @@ import argparse
 
 import yaml
 
-from cellctl.config import ConfigError, Settings, load_settings
+from cellctl.config import Settings
 
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
@@ -14,15 +14,11 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
                        description="Validate FILE (with any --set overrides) and print the "
                        "effective settings, defaults filled in. Exit 2 on any problem.")
     p.add_argument("file", metavar="FILE", help="configuration to check")
-    p.set_defaults(handler=run)
+    p.set_defaults(handler=run, config_from="file")
 
 
-def run(args: argparse.Namespace, _settings: Settings) -> int:
-    try:
-        settings = load_settings(args.file, args.overrides)
-    except ConfigError as exc:
-        print(f"cellctl: {exc}")
-        return 2
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    """The CLI has already loaded FILE with the overrides (any problem exits 2 on stderr)."""
     print(f"# {args.file}: valid")
     print(yaml.safe_dump(settings.model_dump(mode="json"), sort_keys=False, default_flow_style=None))
     return 0

@@ -1,10 +1,152 @@
-"""`cellctl profile` (being written)."""
+"""`cellctl profile PATH...`: measure beads in point clouds and depth frames.
+
+Clouds (.npy/.pcd/.ply, metres, bead frame) are tiled into slices along y; a frame (.npz)
+gives the slice at its roi or at the optical axis; a directory is a sequence of frames in
+name order (a recording). Slices of one input share a learnt bead shape (`profiler.shape:
+auto`). A file that cannot be read is reported and skipped; the others are still measured.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cellctl.config import Settings
+from cellctl.inputs import InputError, expand_paths, load_cloud, load_frame
+from cellctl.log import get_logger
+from cellctl.profiler import ProfilerParams, SliceProfile, profile_slices, tile_slices
+from cellctl.profiler.learner import ShapeLearner
+from cellctl.profiler.slice import fixed_shape
+
+log = get_logger("cellctl.profile")
+
+COLUMNS = ("y_mm", "width_mm", "height_mm", "centre_mm", "area_mm2", "fill")
 
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("profile", parents=[parent], help="(being written)")
-    p.set_defaults(handler=lambda args, settings: 1)
+    p = sub.add_parser("profile", parents=[parent], help="measure beads in clouds and frames",
+                       description=__doc__)
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help=".npy/.pcd/.ply cloud, .npz depth frame, or a directory of frames")
+    p.add_argument("--method", choices=("fit", "gradient"), default=None,
+                   help="edge method (default: profiler.method from the configuration)")
+    p.add_argument("--slice-mm", type=float, default=None,
+                   help="slice length along travel (default: profiler.slice_mm)")
+    p.add_argument("--neighbour-mm", type=float, default=None, metavar="X",
+                   help="expected centre of the neighbouring bead across the bead axis, mm "
+                   "(lets fill be judged where no groove is left)")
+    p.add_argument("--json", action="store_true", help="one JSON object per slice per line")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    params = settings.profiler
+    update: dict[str, object] = {}
+    if args.method:
+        update["method"] = args.method
+    if args.slice_mm is not None:
+        if not 0 < args.slice_mm <= 50:
+            print(f"cellctl: --slice-mm {args.slice_mm}: must be > 0 and <= 50", file=sys.stderr)
+            return 2
+        update["slice_mm"] = args.slice_mm
+    if update:
+        params = params.model_copy(update=update)
+    correction = np.asarray(settings.camera.plane_correction, dtype=float)
+    failures = 0
+    frames: list[Path] = []
+    if not args.json:
+        print(f"{'source':40} " + " ".join(f"{c:>10}" for c in COLUMNS) + "  reason")
+
+    def flush_frames() -> None:
+        nonlocal failures
+        if frames:
+            failures += _profile_frames(frames, params, correction, args)
+            frames.clear()
+
+    for path, kind in expand_paths(args.paths):
+        if kind.startswith("error:"):
+            _report_error(kind.removeprefix("error:"))
+            failures += 1
+            continue
+        if kind == "frame":
+            frames.append(path)
+            continue
+        flush_frames()
+        try:
+            pts_m = load_cloud(path)
+        except InputError as exc:
+            _report_error(str(exc))
+            failures += 1
+            continue
+        slices = tile_slices(pts_m * 1000.0, params.slice_mm)
+        _emit(str(path), profile_slices(slices, params, neighbour_hint_mm=args.neighbour_mm),
+              args.json)
+    flush_frames()
+    return 1 if failures else 0
+
+
+def _profile_frames(paths: list[Path], params: ProfilerParams, correction: np.ndarray,
+                    args: argparse.Namespace) -> int:
+    """Frames in order, as a bead: a first pass learns the shape, a second measures."""
+    from cellctl.profiler.frame import profile_frame
+
+    loaded, failures = [], 0
+    for path in paths:
+        try:
+            loaded.append(load_frame(path))
+        except InputError as exc:
+            _report_error(str(exc))
+            failures += 1
+    shape = fixed_shape(params)
+
+    def measure(frame, shape_, previous):
+        return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
+                             travel_dir=frame.travel_dir, roi=frame.roi,
+                             plane_correction=correction, shape=shape_, previous=previous,
+                             neighbour_hint_mm=args.neighbour_mm)
+
+    if shape is None and params.method == "fit":
+        learner = ShapeLearner(window=max(len(loaded), 1))
+        for frame in loaded:
+            learner.observe(measure(frame, None, None))
+        shape = learner.shape()
+    previous = None
+    for frame in loaded:
+        prof = measure(frame, shape, previous)
+        previous = prof if prof.ok else None
+        _emit(frame.source, [prof], args.json)
+    return failures
+
+
+def _emit(source: str, profiles: list[SliceProfile], as_json: bool) -> None:
+    for prof in profiles:
+        if as_json:
+            row = prof.to_dict()
+            row["source"] = source
+            print(json.dumps(row, allow_nan=False))
+        else:
+            d = prof.to_dict()
+            cells = " ".join(_cell(d.get(c)) for c in COLUMNS)
+            print(f"{_short(source):40} {cells}  {d['reason'] or ''}")
+    sys.stdout.flush()
+
+
+def _cell(value: object) -> str:
+    if value is None:
+        return f"{'-':>10}"
+    if isinstance(value, float):
+        return f"{value:10.3f}"
+    return f"{value!s:>10}"
+
+
+def _short(source: str) -> str:
+    return source if len(source) <= 40 else "..." + source[-37:]
+
+
+def _report_error(message: str) -> None:
+    print(f"cellctl: {message}", file=sys.stderr)
+    log.warning("input_rejected", detail=message)

@@ -62,10 +62,23 @@ def load_settings(
         key, value = parse_override(text)
         _set_dotted(data, key, value, f"--set {text}")
         origin[key] = f"--set {key}"
+    _empty_sections_to_mappings(data, Settings)
     try:
         return Settings.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_problems(exc, data, source, lines, origin)) from None
+
+
+def _empty_sections_to_mappings(data: dict[str, Any], model: type[BaseModel]) -> None:
+    """`camera:` with nothing under it (YAML null) means an empty section, all defaults."""
+    for name, field in model.model_fields.items():
+        sub = field.annotation
+        if not (isinstance(sub, type) and issubclass(sub, BaseModel)) or name not in data:
+            continue
+        if data[name] is None:
+            data[name] = {}
+        if isinstance(data[name], dict):
+            _empty_sections_to_mappings(data[name], sub)
 
 
 def _read_yaml(path: Path) -> tuple[dict[str, Any], dict[str, int]]:
@@ -101,7 +114,9 @@ def _set_dotted(data: dict[str, Any], key: str, value: Any, source: str) -> None
     parts = key.split(".")
     cursor = data
     for i, part in enumerate(parts[:-1]):
-        nxt = cursor.setdefault(part, {})
+        if cursor.get(part) is None:
+            cursor[part] = {}  # an empty section in the file
+        nxt = cursor[part]
         if not isinstance(nxt, dict):
             where = ".".join(parts[: i + 1])
             raise ConfigError(
@@ -129,6 +144,10 @@ def _problems(
 
 
 def _where(key: str, source: str, lines: dict[str, int], origin: dict[str, str]) -> str:
+    # An override inside a failing section (a rule across its keys) is the likely cause.
+    inside = [o for k, o in origin.items() if k.startswith(key + ".")]
+    if inside:
+        return ", ".join(inside)
     probe = key
     while probe:
         if probe in origin:
@@ -194,12 +213,14 @@ def describe_allowed(loc: Sequence[str]) -> str:
         return ""
     if isinstance(current, type) and issubclass(current, BaseModel):
         return f"a section with keys {', '.join(sorted(current.model_fields))}"
-    text = _type_text(current)
+    extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+    text = str(extra["allowed"]) if "allowed" in extra else _type_text(current)
     bounds = []
     for meta in field.metadata:
-        for cls, sym in ((at.Ge, ">="), (at.Gt, ">"), (at.Le, "<="), (at.Lt, "<")):
+        for cls, attr, sym in ((at.Ge, "ge", ">="), (at.Gt, "gt", ">"), (at.Le, "le", "<="),
+                               (at.Lt, "lt", "<")):
             if isinstance(meta, cls):
-                bounds.append(f"{sym} {next(iter(vars(meta).values()))}")
+                bounds.append(f"{sym} {getattr(meta, attr)}")
         if isinstance(meta, at.MinLen):
             bounds.append(f"at least {meta.min_length} characters")
         if isinstance(meta, at.MaxLen):
@@ -217,6 +238,9 @@ def _type_text(annotation: Any) -> str:
         return "one of " + ", ".join(repr(a) for a in get_args(annotation))
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_text(a) for a in get_args(annotation))
+    if origin is list:
+        args = get_args(annotation)
+        return f"a list of ({_type_text(args[0])})" if args else "a list"
     if origin is tuple:
         args = get_args(annotation)
         return f"a list of {len(args)} ({_type_text(args[0])})" if args else "a list"

@@ -12,17 +12,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from cellctl.profiler.params import ProfilerParams
 
-Matrix4 = tuple[
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-    tuple[float, float, float, float],
-]
-IDENTITY4: Matrix4 = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+Matrix4 = list[list[float]]
+IDENTITY4: Matrix4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                      [0.0, 0.0, 0.0, 1.0]]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class CellSection(_Section):
@@ -39,6 +35,7 @@ class LoggingSection(_Section):
 class CameraSection(_Section):
     plane_correction: Matrix4 = Field(
         IDENTITY4,
+        json_schema_extra={"allowed": "a 4x4 matrix: 4 lists of 4 numbers"},
         description="rigid 4x4 applied after T_world_camera so z=0 is the substrate "
         "(printed by `cellctl calibrate plane`)",
     )
@@ -46,6 +43,8 @@ class CameraSection(_Section):
     @field_validator("plane_correction")
     @classmethod
     def _rigid(cls, value: Matrix4) -> Matrix4:
+        if len(value) != 4 or any(len(row) != 4 for row in value):
+            raise ValueError("must be 4 rows of 4 numbers")
         m = np.asarray(value, dtype=float)
         rot = m[:3, :3]
         if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):

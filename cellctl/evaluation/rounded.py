@@ -75,6 +75,10 @@ def random_bead(shape: str, rng: np.random.Generator) -> tuple[Bead, float, floa
     return Bead(shape, width, height, c0), float(rng.choice([0.25, 0.5])), rng.uniform(0.05, 0.15)
 
 
+def yawed(bead: Bead, yaw_deg: float) -> Bead:
+    return Bead(bead.shape, bead.width_mm, bead.height_mm, bead.centre_mm, yaw_deg=yaw_deg)
+
+
 def evaluate_rounded(
     beads_per_shape: int = 30, perturbation: Perturbation = CLEAN, seed: int = 7,
     params: ProfilerParams | None = None,
@@ -91,10 +95,15 @@ def evaluate_rounded(
                 [bead], tilt_x_deg=rng.uniform(-p.max_tilt_deg, p.max_tilt_deg),
                 tilt_y_deg=rng.uniform(-p.max_tilt_deg, p.max_tilt_deg),
                 offset_mm=rng.uniform(-p.max_offset_mm, p.max_offset_mm))
-            yaw = rng.uniform(-p.max_yaw_deg, p.max_yaw_deg)
-            # With yaw the bead frame is the bead's own: rotate the sampling grid, not the bead.
+            # Yaw two ways: the sampling grid turned against the bead, and the bead's axis
+            # turned against the frame's y (a travel direction a little off the real bead).
+            grid_yaw = rng.uniform(-p.max_yaw_deg, p.max_yaw_deg)
+            bead_yaw = rng.uniform(-p.max_yaw_deg, p.max_yaw_deg)
+            bead = yawed(bead, bead_yaw)
+            surface = Surface([bead], tilt_x_deg=surface.tilt_x_deg,
+                              tilt_y_deg=surface.tilt_y_deg, offset_mm=surface.offset_mm)
             pts = sample(surface, 0.0, BEAD_MM, Sampling(spacing_mm=pitch, noise_mm=noise,
-                                                         yaw_deg=yaw, holes=p.holes,
+                                                         yaw_deg=grid_yaw, holes=p.holes,
                                                          outliers=p.outliers), rng)
             slices = tile_slices(pts, params.slice_mm)
             for (yc, _), prof in zip(slices, profile_slices(slices, params), strict=True):
@@ -104,7 +113,9 @@ def evaluate_rounded(
                     continue
                 err.width.append(prof.width_mm - float(bead.width_at(yy)[0]))
                 err.height.append(prof.height_mm - float(bead.height_at(yy)[0]))
-                err.centre.append(prof.centre_mm - float(bead.centre_at(yy)[0]))
+                # the axis at the slice centre (the bead may run at an angle to y)
+                axis_x = float(bead.centre_at(yy)[0]) + np.tan(np.radians(bead.yaw_deg)) * yc
+                err.centre.append(prof.centre_mm - axis_x)
                 err.area_rel.append(prof.area_mm2 / float(bead.area_at(yy)[0]) - 1.0)
         out[shape] = err
     return out
@@ -115,7 +126,7 @@ def format_rounded(results: dict[str, Errors], title: str) -> str:
              f"{'H rms':>6} {'H max':>6} | {'C rms':>6} {'C max':>6} | {'A rms%':>6} {'A p99%':>6} "
              f"{'A max%':>6}"]
     allerr = Errors()
-    for shape, e in results.items():
+    for e in results.values():
         for name in ("width", "height", "centre", "area_rel"):
             getattr(allerr, name).extend(getattr(e, name))
         allerr.failed += e.failed

@@ -20,7 +20,7 @@ import numpy as np
 MAD_TO_SIGMA = 1.4826
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Profile1D:
     """Bin samples sorted by x: mean position, mean height above substrate, point count."""
 
@@ -33,7 +33,7 @@ class Profile1D:
         return int(self.x.size)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class CrossSection:
     profile: Profile1D
     slope: float  # substrate dz/dx
@@ -59,19 +59,31 @@ def cross_section(
     starts = np.cumsum(counts) - counts
     order = np.lexsort((z, b))
     med = z[order[np.minimum(starts + counts // 2, b.size - 1)]]
+    occ = counts.nonzero()[0]
+    m = med[occ]
+    k = m.size
+    # Median of three neighbouring bins: a bin holding one or two points (common at half
+    # the spacing) cannot vouch for itself, so a wild point alone in its bin still goes.
+    padded = np.empty(k + 2)
+    padded[1:-1] = m
+    padded[0], padded[-1] = m[0], m[-1]
+    lo, hi = padded[:-2], padded[2:]
+    m = np.maximum(np.minimum(lo, hi), np.minimum(np.maximum(lo, hi), m))
+    med[occ] = m
     dev = np.abs(z - med[b])
-    sigma_w = MAD_TO_SIGMA * float(np.partition(dev, dev.size // 2)[dev.size // 2])
+    half = dev.size // 2
+    scratch = dev.copy()
+    scratch.partition(half)
+    sigma_w = MAD_TO_SIGMA * float(scratch[half])
     # A bin straddling a steep wall keeps both its high and low points (they carry the wall's
     # sub-bin position): its tolerance grows by the step to its occupied neighbours. Only
     # isolated spikes go.
-    occ = np.flatnonzero(counts)
     tol = np.full(nb, max(clip_sigmas * 1.5 * sigma_w, clip_floor))
-    if occ.size > 1:
-        step = np.abs(np.diff(med[occ]))
-        big = np.zeros(occ.size)
-        big[:-1] = step
-        np.maximum(big[1:], step, out=big[1:])
-        tol[occ] += big
+    if k > 1:
+        padded[1:-1] = m
+        padded[0], padded[-1] = m[0], m[-1]
+        step = np.abs(padded[1:] - padded[:-1])  # k + 1 steps, zero at both ends
+        tol[occ] += np.maximum(step[:-1], step[1:])
     keep = dev <= tol[b]
     bk = b[keep]
     wt = np.bincount(bk, minlength=nb).astype(float)
@@ -117,7 +129,9 @@ def _substrate_line(
     and the noise of one point (bin residual scatter times sqrt(count))."""
     n = zb.size
     k = min(int(seed_quantile * n), n - 1)
-    seed = float(np.partition(zb, k)[k])
+    scratch = zb.copy()
+    scratch.partition(k)
+    seed = float(scratch[k])
     sel = np.abs(zb - seed) < seed_band
     sqw = np.sqrt(wb)
     slope, offset, s = 0.0, seed, 1.0
@@ -127,9 +141,11 @@ def _substrate_line(
         ar = np.abs(r[sel])
         if ar.size == 0:
             break
-        s = max(MAD_TO_SIGMA * float(np.partition(ar, ar.size // 2)[ar.size // 2]), 1e-4)
+        half = ar.size // 2
+        ar.partition(half)
+        s = max(MAD_TO_SIGMA * float(ar[half]), 1e-4)
         new = np.abs(r) < 3.5 * s
-        raised = np.flatnonzero(r > 5.0 * s)
+        raised = (r > 5.0 * s).nonzero()[0]
         if raised.size:
             new[max(int(raised[0]) - 3, 0) : int(raised[-1]) + 4] = False
         if np.count_nonzero(new) < 2:

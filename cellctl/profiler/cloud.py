@@ -41,20 +41,29 @@ def tile_slices(points_mm: np.ndarray, slice_mm: float) -> list[tuple[float, np.
 def profile_slices(
     slices: Sequence[tuple[float, np.ndarray]],
     params: ProfilerParams = DEFAULT_PARAMS,
+    *,
+    neighbour_hint_mm: float | None = None,
 ) -> list[SliceProfile]:
     """Profile slices of one bead. With `shape: auto`, a first pass learns the family from all
     slices and a second measures each slice against it (offline, so both passes see all)."""
+    hint = {"neighbour_hint_mm": neighbour_hint_mm}
     pinned = fixed_shape(params)
     if params.method != "fit" or pinned is not None:
-        return [profile_slice(p, params, y_mm=yc, shape=pinned) for yc, p in slices]
-    first = [profile_slice(p, params, y_mm=yc) for yc, p in slices]
+        return [profile_slice(p, params, y_mm=yc, shape=pinned, **hint) for yc, p in slices]
+    first = [profile_slice(p, params, y_mm=yc, **hint) for yc, p in slices]
     learner = ShapeLearner(window=max(len(first), 1))
     for prof in first:
         learner.observe(prof)
     shape = learner.shape()
     if shape is None:
         return first
-    return [profile_slice(p, params, y_mm=yc, shape=shape) for yc, p in slices]
+    out: list[SliceProfile] = []
+    previous = None
+    for yc, p in slices:  # as a printing bead is measured: each slice warm-starts the next
+        prof = profile_slice(p, params, y_mm=yc, shape=shape, previous=previous, **hint)
+        previous = prof if prof.ok else None
+        out.append(prof)
+    return out
 
 
 def profile_cloud(

@@ -46,8 +46,11 @@ def profile_fit(
     if isinstance(seg, str):
         return fail(seg)
 
-    slope = axis_slope(x, y, cs.h, cs.keep, left=seg.window_left, right=seg.window_right,
-                       threshold=seg.threshold, row_pitch=spacing)
+    # The bead's own extent, not the fit window: a wild point on the substrate far out would
+    # have a long lever arm on a row's centroid.
+    slope = axis_slope(x, y, cs.h, cs.keep, left=seg.rough_left, right=seg.rough_right,
+                       threshold=seg.threshold, ceiling=1.1 * seg.crest_h, bin_width=spacing,
+                       sigma=cs.sigma)
     max_slope = math.tan(math.radians(params.max_yaw_deg))
     slope = min(max(slope, -max_slope), max_slope)
     xs = x
@@ -72,7 +75,7 @@ def profile_fit(
     quarter = 0.25 * (fit.xr - fit.xl)
     inset = cs.keep & (xs >= fit.xl + quarter) & (xs <= fit.xr - quarter)
     hin = cs.h[inset]
-    mean_height = float(hin.mean()) if hin.size else crest_h
+    mean_height = float(hin.sum()) / hin.size if hin.size else crest_h
     fill, ratio = classify_fill(seg.neighbour, seg.crest_h, params.fill)
     nb = seg.neighbour
     return SliceProfile(
@@ -118,9 +121,9 @@ def _fit_cross_section(
 ) -> tuple[ShapeFit | None, dict[str, list[float]]]:
     """Best fit, and (when learning) each family's [score, kappa, skew] for the ShapeLearner."""
     m = (X >= seg.window_left) & (X <= seg.window_right)
-    if np.count_nonzero(m) < 6:
-        return None, {}
     X, H, W = X[m], H[m], W[m]
+    if X.size < 6:
+        return None, {}
     extent = seg.rough_right - seg.rough_left
     bounds = (seg.rough_left - 0.6 * extent - 1.0, seg.rough_right + 0.6 * extent + 1.0)
     if warm is not None:
@@ -155,6 +158,11 @@ def _fit_cross_section(
         # Compare models by cost plus half a log-n per parameter (BIC in Huber units), so a
         # five-parameter rounded shape must earn its extra freedom against a four-parameter box.
         score = fit.cost + 0.5 * math.log(max(X.size, 2)) * (5 if learn else 3 + (cand.q == 0.0))
+        if learn and cand.q == 1.0:
+            # A soft prior on the body: finite-contact-angle beads are parabolic, cosine or
+            # shallow caps (|kappa| <= 0.35). A much fuller body with a finite contact angle
+            # is what an elliptical bead looks like in noisy, coarse data; it must be earned.
+            score += 0.5 * (max(0.0, abs(fit.kappa) - 0.35) / 0.1) ** 2
         if shape is None:
             families[str(cand.q)] = [round(score, 3), round(fit.kappa, 4), round(fit.skew, 4)]
         if best is None or score < best_score:

@@ -17,18 +17,16 @@ import numpy as np
 from cellctl.profiler.result import SliceProfile
 from cellctl.profiler.shapes import BeadShape, describe
 
-
-_CAP = 10.0
+_CAP = 5.0
 
 
 class ShapeLearner:
     """Pooled model selection over the last `window` slices of a bead.
 
     Each freely-fitted slice reports, for every family it tried (q = 1, 1/2, 0), its
-    penalised cost and fitted body. The family with the lowest summed (capped) excess cost
-    wins: a pooled likelihood, robust to a few bad slices, not a vote in which a slice that
-    barely prefers one family counts as much as one that is sure. Its body (kappa, skew) is
-    the median of that family's fits."""
+    penalised cost and fitted body. The family with the lowest median excess cost over the
+    slices' own best wins (ties: the lowest capped sum): pooled evidence, robust to a few bad
+    slices. Its body (kappa, skew) is the median of that family's fits."""
 
     def __init__(self, *, window: int = 40, min_slices: int = 3):
         self._obs: deque[dict[str, list[float]]] = deque(maxlen=window)
@@ -48,14 +46,17 @@ class ShapeLearner:
         keys = set.intersection(*(set(o) for o in self._obs))
         if not keys:
             return None
-        # Each slice's penalised cost relative to its own best family, capped, summed: a slice
-        # whose fit of one family went astray (a wild point, a local minimum) can cost that
-        # family at most CAP, so it cannot overturn what the other slices agree on.
-        totals = dict.fromkeys(keys, 0.0)
+        # Each slice's penalised cost relative to its own best family. The family whose
+        # median excess is lowest wins, ties broken by the capped sum: a slice whose fit of
+        # one family went astray (a wild point, a local minimum) cannot overturn what the
+        # other slices agree on.
+        excess: dict[str, list[float]] = {k: [] for k in keys}
         for o in self._obs:
             floor = min(o[k][0] for k in keys)
             for k in keys:
-                totals[k] += min(o[k][0] - floor, _CAP)
+                excess[k].append(o[k][0] - floor)
+        totals = {k: (float(np.median(v)), float(np.minimum(v, _CAP).sum()))
+                  for k, v in excess.items()}
         best = min(totals, key=totals.__getitem__)
         q = float(best)
         body = np.array([o[best][1:] for o in self._obs])

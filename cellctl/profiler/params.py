@@ -15,7 +15,7 @@ ShapeName = Literal["auto", "parabolic", "cosine", "elliptical", "box"]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class FillParams(_Strict):

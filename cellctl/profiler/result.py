@@ -9,12 +9,13 @@ from typing import Any, Literal
 Fill = Literal["under", "normal", "over", "single"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class SliceProfile:
     """Geometry of one bead slice, in the bead frame (x across, y along travel, z up), in mm.
 
     When `ok` is false the geometry fields are None and `reason` says why: the profiler never
-    reports a made-up width.
+    reports a made-up width. (Not frozen: a frozen dataclass's __init__ costs microseconds
+    that a 0.3 ms budget notices; treat it as a value all the same.)
     """
 
     ok: bool

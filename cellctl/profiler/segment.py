@@ -18,7 +18,7 @@ from cellctl.profiler.binning import Profile1D
 _SMOOTH = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0  # binomial ~ Gaussian, sigma = 1 bin
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Neighbour:
     side: int  # -1: left (smaller x), +1: right
     crest_x: float
@@ -26,10 +26,9 @@ class Neighbour:
     valley_x: float
     valley_h: float
     touching: bool  # the surface between the crests never returns to the substrate
-    plateau: bool  # found as a plateau/shoulder, not as a separate crest
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Segmentation:
     crest_index: int
     crest_x: float
@@ -50,35 +49,29 @@ def smooth(h: np.ndarray) -> np.ndarray:
 
 
 def find_peaks(h: np.ndarray, min_height: float, min_prominence: float) -> list[int]:
-    """Indices of local maxima at least `min_height` high that stand `min_prominence` above
-    the higher of the two lowest points separating them from any higher ground."""
-    n = h.size
-    # Candidates: the highest point within two bins either side (noise on a crest makes many
-    # tiny local maxima; this keeps one per crest before the prominence walk).
-    pad = np.concatenate(([-np.inf, -np.inf], h, [-np.inf, -np.inf]))
-    local = np.maximum(np.maximum(pad[:-4], pad[1:-3]), np.maximum(pad[3:-1], pad[4:]))
-    cand = np.flatnonzero((h > local) & (h >= min_height)).tolist()
-    if not cand:
+    """Indices of crests at least `min_height` high that stand `min_prominence` above the col
+    separating them from any higher crest (topographic prominence)."""
+    # Candidates: the highest point within three bins either side (noise on a crest makes many
+    # tiny local maxima; this keeps one per crest).
+    pad = np.concatenate((np.full(3, -np.inf), h, np.full(3, -np.inf)))
+    local = np.maximum.reduce([pad[:-6], pad[1:-5], pad[2:-4], pad[4:-2], pad[5:-1], pad[6:]])
+    cand = np.flatnonzero((h > local) & (h >= min_height))
+    if cand.size == 0:
         return []
-    vals = h.tolist()
-    out = []
-    for i in cand:
-        hi = vals[i]
-        left_min = hi
-        j = i - 1
-        while j >= 0 and vals[j] <= hi:
-            left_min = min(left_min, vals[j])
-            j -= 1
-        left_base = left_min if j >= 0 else left_min  # open end: the lowest point reached
-        right_min = hi
-        j = i + 1
-        while j < n and vals[j] <= hi:
-            right_min = min(right_min, vals[j])
-            j += 1
-        right_base = right_min
-        if hi - max(left_base, right_base) >= min_prominence:
-            out.append(i)
-    return out
+    order = cand[np.argsort(-h[cand], kind="stable")].tolist()
+    kept: list[int] = []
+    higher: list[int] = []  # candidates already visited (all at least as high)
+    for i in order:
+        hi = float(h[i])
+        left = [j for j in higher if j < i]
+        right = [j for j in higher if j > i]
+        col_left = float(h[max(left) : i + 1].min()) if left else float(h[: i + 1].min())
+        col_right = float(h[i : min(right) + 1].min()) if right else float(h[i:].min())
+        # the higher of the two cols; a side with no higher crest runs to the slice's end
+        if hi - max(col_left, col_right) >= min_prominence:
+            kept.append(i)
+        higher.append(i)
+    return sorted(kept)
 
 
 def _crest(
@@ -141,18 +134,27 @@ def segment(
             f"no bead: the surface is flat within {hmax:.2f} mm "
             f"(a bead must rise at least {min_bead_height:.2f} mm)"
         )
-    sigma_bin = sigma / math.sqrt(max(float(prof.w.mean()), 1.0))
-    prominence = max(3.0 * sigma_bin, 0.04 * hmax, 0.5 * min_bead_height)
-    peaks = np.array(find_peaks(hs, min_bead_height, prominence), dtype=np.intp)
-    if peaks.size == 0:
-        peaks = np.array([int(np.argmax(hs))])
-    primary = int(peaks[np.argmin(np.abs(x[peaks] - expected_centre))])
-    primary, crest_x, crest_h, top_lo, top_hi = _crest(
-        x, hs, primary, max(4.0 * sigma_bin, 0.05 * float(hs[primary])))
-    peaks = peaks[(peaks < top_lo) | (peaks > top_hi)]
-    threshold = max(4.0 * sigma_bin, 0.06 * crest_h, 0.5 * sigma)
-
-    neighbour = _find_neighbour(x, h, hs, peaks, primary, crest_h, threshold, neighbour_hint)
+    sigma_bin = sigma / math.sqrt(max(float(prof.w.sum()) / prof.w.size, 1.0))
+    if neighbour_hint is not None and abs(neighbour_hint - expected_centre) > 2 * prof.bin_width:
+        hinted = _hinted(x, h, hs, expected_centre, neighbour_hint, sigma_bin, sigma)
+        if hinted is not None:
+            primary, crest_x, crest_h, threshold, neighbour = hinted
+        else:
+            neighbour_hint = None
+    if neighbour_hint is None:
+        prominence = max(3.0 * sigma_bin, 0.04 * hmax, 0.5 * min_bead_height)
+        peaks = np.array(find_peaks(hs, min_bead_height, prominence), dtype=np.intp)
+        if peaks.size == 0:
+            peaks = np.array([int(np.argmax(hs))])
+        # This bead is the substantial crest nearest the axis: a bump on a flank (a wild
+        # cluster, a drip) is not a bead just because it happens to sit nearer.
+        tall = peaks[hs[peaks] >= 0.5 * float(hs[peaks].max())]
+        primary = int(tall[np.argmin(np.abs(x[tall] - expected_centre))])
+        primary, crest_x, crest_h, top_lo, top_hi = _crest(
+            x, hs, primary, max(4.0 * sigma_bin, 0.05 * float(hs[primary])))
+        peaks = peaks[(peaks < top_lo) | (peaks > top_hi)]
+        threshold = _threshold(sigma_bin, crest_h, sigma)
+        neighbour = _find_neighbour(x, h, hs, peaks, primary, crest_h, threshold)
     # Rough extent: walk out from the crest while clearly above the substrate, stopping at a
     # touching neighbour's valley.
     stop_left, stop_right = 0, n - 1
@@ -169,20 +171,17 @@ def segment(
     right = primary
     while right < stop_right and above[right + 1]:
         right += 1
-    if neighbour is None:
-        neighbour = _find_plateau(x, hs, primary, left, right, crest_h, expected_centre)
     rough_left, rough_right = float(x[left]), float(x[right])
     extent = max(rough_right - rough_left, prof.bin_width)
     margin = max(0.35 * extent, 4.0 * prof.bin_width)
     window_left, window_right = rough_left - margin, rough_right + margin
     if neighbour is not None:
-        if neighbour.plateau:
-            # This bead's own flank on the plateau side is buried: fit only what is visible,
-            # the free flank and a little past the crest.
+        cut = neighbour.valley_x
+        if neighbour.touching and neighbour.valley_h >= 0.9 * crest_h:
+            # No groove left (overfill): this bead's own flank on that side is buried under
+            # the plateau; fit only what is visible, the free flank and a little past the crest.
             free = crest_x - rough_left if neighbour.side > 0 else rough_right - crest_x
             cut = crest_x + neighbour.side * 0.6 * free
-        else:
-            cut = neighbour.valley_x
         if neighbour.side < 0:
             window_left = max(window_left, cut)
         else:
@@ -200,6 +199,34 @@ def segment(
     )
 
 
+def _threshold(sigma_bin: float, crest_h: float, sigma: float) -> float:
+    """Height above which a bin is clearly bead, not substrate noise."""
+    return max(4.0 * sigma_bin, 0.06 * crest_h, 0.5 * sigma)
+
+
+def _hinted(
+    x: np.ndarray, h: np.ndarray, hs: np.ndarray, axis: float, hint: float, sigma_bin: float,
+    sigma: float,
+) -> tuple[int, float, float, float, Neighbour | None] | None:
+    """With the neighbour's expected centre known (the daemon has it from the job), each crest
+    is the highest point within half a pitch of its own bead's axis, even where no groove is
+    left to separate them: a plateau or a ridge between the beads is still judged."""
+    r = 0.5 * abs(hint - axis)
+    own = np.flatnonzero(np.abs(x - axis) <= r)
+    other = np.flatnonzero(np.abs(x - hint) <= r)
+    if own.size < 2:
+        return None
+    primary = int(own[np.argmax(hs[own])])
+    crest_x, crest_h = _vertex(x, hs, primary)
+    threshold = _threshold(sigma_bin, crest_h, sigma)
+    if other.size == 0:
+        return primary, crest_x, crest_h, threshold, None
+    j = int(other[np.argmax(hs[other])])
+    if hs[j] < 0.3 * crest_h:
+        return primary, crest_x, crest_h, threshold, None
+    return primary, crest_x, crest_h, threshold, _between(x, h, hs, primary, j, crest_h, threshold)
+
+
 def _find_neighbour(
     x: np.ndarray,
     h: np.ndarray,
@@ -208,16 +235,18 @@ def _find_neighbour(
     primary: int,
     crest_h: float,
     threshold: float,
-    hint: float | None,
 ) -> Neighbour | None:
     others = [int(p) for p in peaks if hs[p] >= 0.3 * crest_h]
-    if hint is not None and not others:
-        j = int(np.argmin(np.abs(x - hint)))
-        if hs[j] >= 0.3 * crest_h and j != primary:
-            others = [j]
     if not others:
         return None
     other = min(others, key=lambda p: abs(x[p] - x[primary]))
+    return _between(x, h, hs, primary, other, crest_h, threshold)
+
+
+def _between(
+    x: np.ndarray, h: np.ndarray, hs: np.ndarray, primary: int, other: int, crest_h: float,
+    threshold: float,
+) -> Neighbour:
     lo, hi = sorted((primary, other))
     between = slice(lo, hi + 1)
     j = lo + int(np.argmin(hs[between]))
@@ -230,7 +259,6 @@ def _find_neighbour(
         valley_x=valley_x,
         valley_h=valley_h,
         touching=valley_h > threshold,
-        plateau=False,
     )
 
 
@@ -250,38 +278,3 @@ def _valley(
         j = a + int(np.argmin(h[a : b + 1]))
     vx, vh = _vertex(x, h, j)
     return vx, max(min(vh, float(h[j])), float(h[max(lo, j - 1) : min(hi, j + 1) + 1].min()))
-
-
-def _find_plateau(
-    x: np.ndarray, hs: np.ndarray, primary: int, left: int, right: int, crest_h: float,
-    axis: float,
-) -> Neighbour | None:
-    """A neighbour merged into this bead without any groove: seen from the bead axis, the
-    raised region runs on to one side at nearly crest height three times as far as to the
-    other (overfill: a plateau). A bead a little off the axis does not; milder plateaus need
-    the neighbour's expected position (`neighbour_hint`), which the daemon has from the job."""
-    half_left = axis - float(x[left])
-    half_right = float(x[right]) - axis
-    short, long_side = (half_left, 1) if half_left < half_right else (half_right, -1)
-    longer = max(half_left, half_right)
-    if short <= 0 or longer < 3.0 * short:
-        return None
-    idx = range(primary + 1, right + 1) if long_side > 0 else range(primary - 1, left - 1, -1)
-    far = primary
-    for i in idx:
-        if hs[i] < 0.9 * crest_h:
-            break
-        far = i
-    if abs(float(x[far]) - axis) < 1.2 * short:
-        return None
-    lo, hi = sorted((primary, far))
-    j = lo + int(np.argmin(hs[lo : hi + 1]))
-    return Neighbour(
-        side=long_side,
-        crest_x=float(x[far]),
-        crest_h=float(hs[far]),
-        valley_x=float(x[j]),
-        valley_h=float(hs[j]),
-        touching=True,
-        plateau=True,
-    )

@@ -31,7 +31,7 @@ _T2 = _T * _T
 _BASE = {1.0: 1.0 - _T2, 0.5: np.sqrt(1.0 - _T2), 0.0: np.ones_like(_T)}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ShapeFit:
     q: float
     kappa: float
@@ -51,9 +51,31 @@ class ShapeFit:
         return model(x, self.q, self.kappa, self.skew, self.xl, self.xr, self.a)
 
     def crest(self) -> tuple[float, float]:
-        if self.skew == 0.0 and self.kappa <= self.q:
-            # symmetric body no fuller than the contact factor: the crest is the centre
-            return 0.5 * (self.xl + self.xr), self.a
+        """Highest point of the fitted cross-section (Newton on t, in floats: this runs on
+        every slice and a grid search costs more than the whole rest of the output)."""
+        c, w = 0.5 * (self.xl + self.xr), 0.5 * (self.xr - self.xl)
+        q, k, s = self.q, self.kappa, self.skew
+        if s == 0.0 and k <= q:
+            return c, self.a  # symmetric body no fuller than the contact factor
+        t = 0.0
+        for _ in range(8):
+            # h/a = (1-t^2)^q (1 + k t^2 + s t); f = d ln h / dt, solved for f(t) = 0
+            one = max(1.0 - t * t, 1e-9)
+            body = 1.0 + k * t * t + s * t
+            f = -2.0 * q * t / one + (2.0 * k * t + s) / body
+            df = -2.0 * q * (1.0 + t * t) / (one * one) + (2.0 * k * body - (2.0 * k * t + s) ** 2) / (
+                body * body)
+            if df >= 0.0:  # a body fuller than its contact factor: crest off the centre
+                return self._crest_by_grid()
+            step = f / df
+            t = min(max(t - step, -0.95), 0.95)
+            if abs(step) < 1e-7:
+                break
+        one = max(1.0 - t * t, 0.0)
+        base = one if q == 1.0 else math.sqrt(one) if q == 0.5 else 1.0
+        return c + w * t, self.a * base * (1.0 + k * t * t + s * t)
+
+    def _crest_by_grid(self) -> tuple[float, float]:
         h = self.a * _BASE[self.q] * (1.0 + self.kappa * _T2 + self.skew * _T)
         i = int(np.argmax(h))
         return 0.5 * (self.xl + self.xr) + 0.5 * (self.xr - self.xl) * float(_T[i]), float(h[i])
@@ -164,6 +186,9 @@ def fit_rounded(
     """
     q, kappa, skew = shape.q, shape.kappa, shape.skew
     lo_bound, hi_bound = bounds
+    if not xr - xl >= min_width:  # a start narrower than a few bins cannot be fitted from
+        mid = 0.5 * (xl + xr)
+        xl, xr = mid - 0.5 * min_width, mid + 0.5 * min_width
     sw = np.sqrt(W) * (1.0 / sigma)
     npar = 5 if learn_shape else 3
     k_lo, k_hi = KAPPA_RANGE.get(q, (-0.6, 1.0))
@@ -176,8 +201,7 @@ def fit_rounded(
     cost = robust_cost(r, sw)
     lam = 1e-3
     for _ in range(max_iter):
-        z = np.abs(r * sw)
-        irls = W * np.minimum(1.0, HUBER_K / np.maximum(z, 1e-12))
+        irls = W * np.minimum(1.0, HUBER_K / (np.abs(r * sw) + 1e-12))
         if bas.body is None:
             dfw = (a * bas.half_inv_w) * bas.dS
         else:
@@ -195,7 +219,7 @@ def fit_rounded(
         moved = 0.0
         for _ in range(6):
             step = _solve(A, g, lam)
-            if step is None or not all(math.isfinite(v) for v in step):
+            if step is None or not math.isfinite(sum(step)):
                 return None
             lim = 0.25 * (xr - xl)
             nxl = max(xl + min(max(step[0], -lim), lim), lo_bound)
@@ -220,7 +244,9 @@ def fit_rounded(
                 accepted = True
                 break
             lam *= 10.0
-        if not accepted or moved < 2e-3:
+        # Near the optimum Gauss-Newton converges quadratically: after a step of 30 um the
+        # next is about a micrometre (checked on the rounded-bead benchmark).
+        if not accepted or moved < 0.03:
             break
     rms = math.sqrt(float(np.dot(W * r, r)) / float(W.sum()))
     return ShapeFit(q=q, kappa=kappa, skew=skew, xl=xl, xr=xr, a=a, cost=cost, rms=rms,

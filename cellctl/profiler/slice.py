@@ -48,8 +48,10 @@ def profile_slice(
     if n == 0:
         return failed(f"too few valid points (0 of {total}; need >= {params.min_points})",
                       method=method, y_mm=y_mm)
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    reach = max(float(-lo.min()), float(hi.max()))
+    x, y, z = pts.T  # views; numpy handles the stride at no measurable cost at these sizes
+    lo = (float(x.min()), float(y.min()), float(z.min()))
+    hi = (float(x.max()), float(y.max()), float(z.max()))
+    reach = max(-min(lo), max(hi))
     if reach > _MAX_ABS_MM:
         return failed(f"coordinates reach {reach:.3g} mm: not a bead frame in millimetres",
                       method=method, n_points=n)
@@ -58,12 +60,11 @@ def profile_slice(
     if n < params.min_points:
         return failed(f"too few valid points ({n} of {total}; need >= {params.min_points})",
                       method=method, n_points=n, y_mm=y_mm)
-    x, y, z = pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy()
     if method == "gradient":
         return profile_gradient(x, y, z, params, expected_centre=expected_centre_mm, y_mm=y_mm)
     if shape is None:
         shape = fixed_shape(params)
-    extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+    extent = (lo[0], hi[0], lo[1], hi[1])
     return profile_fit(x, y, z, params, shape=shape, previous=previous, extent=extent,
                        expected_centre=expected_centre_mm, neighbour_hint=neighbour_hint_mm,
                        y_mm=y_mm)

@@ -39,12 +39,16 @@ def unit_section(shape: str, u: np.ndarray, cap_height_ratio: float = 0.5) -> np
 
 @dataclass(frozen=True)
 class Bead:
-    """One straight bead along y. Width and height may vary along y (callables of y)."""
+    """One straight bead along y, or at `yaw_deg` to y (its axis x = centre + tan(yaw) y).
+
+    Width and height may vary along the bead (callables of y); width is measured across the
+    bead's own axis."""
 
     shape: str
     width_mm: float | Callable[[np.ndarray], np.ndarray]
     height_mm: float | Callable[[np.ndarray], np.ndarray]
     centre_mm: float | Callable[[np.ndarray], np.ndarray] = 0.0
+    yaw_deg: float = 0.0
 
     def _at(self, value, y: np.ndarray) -> np.ndarray:
         return value(y) if callable(value) else np.full_like(y, float(value))
@@ -60,6 +64,9 @@ class Bead:
 
     def surface(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         w, hgt, c = self.width_at(y), self.height_at(y), self.centre_at(y)
+        if self.yaw_deg:
+            yaw = math.radians(self.yaw_deg)
+            x = c + (x - c - math.tan(yaw) * y) * math.cos(yaw)  # distance across the axis
         ratio = np.clip(hgt / np.maximum(w / 2.0, 1e-9), 1e-3, 1.0)
         if self.shape == "cap":
             # a cap's shape follows its aspect; evaluate per point

@@ -1,0 +1,28 @@
+"""Every benchmark in turn; exit status 1 if any target is missed.
+Run: make bench (or .venv/bin/python benchmarks/run_all.py)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import fill_pairs  # noqa: E402
+import profiler_speed  # noqa: E402
+import rounded_beads  # noqa: E402
+import thesis_tables  # noqa: E402
+
+
+def main() -> int:
+    status = 0
+    for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed):
+        start = time.perf_counter()
+        status |= module.main()
+        print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

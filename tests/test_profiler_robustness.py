@@ -1,0 +1,88 @@
+"""Wild points, holes, yaw, a tilted substrate, and inputs with no bead at all."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cellctl.profiler import PRESETS, ProfilerParams, profile_slice
+from cellctl.sim.beads import Bead, Sampling, Surface, sample
+from tests.conftest import bead_slice
+
+
+def _one(rng, bead_yaw_deg=0.0, **kw):
+    surface_kw = {k: kw.pop(k) for k in ("tilt_x_deg", "tilt_y_deg", "offset_mm") if k in kw}
+    bead = Bead("parabolic", 7.0, 3.0, yaw_deg=bead_yaw_deg)
+    pts = sample(Surface([bead], **surface_kw), 0.0, 2.5,
+                 Sampling(spacing_mm=0.25, noise_mm=0.08, **kw), rng)
+    return profile_slice(pts, shape=PRESETS["parabolic"])
+
+
+def test_wild_points_do_not_move_the_edges(rng):
+    prof = _one(rng, outliers=0.02, outlier_range_mm=(-20.0, 30.0))
+    assert prof.ok and abs(prof.width_mm - 7.0) < 0.1 and abs(prof.height_mm - 3.0) < 0.05
+
+
+def test_holes_are_ignored(rng):
+    prof = _one(rng, holes=0.1)
+    assert prof.ok and abs(prof.width_mm - 7.0) < 0.1
+
+
+def test_sampling_grid_at_an_angle_to_the_bead(rng):
+    prof = _one(rng, yaw_deg=5.0)
+    assert prof.ok and abs(prof.yaw_deg) < 1.0 and abs(prof.width_mm - 7.0) < 0.1
+
+
+def test_bead_at_an_angle_to_the_frame_is_measured_across_its_axis(rng):
+    prof = _one(rng, bead_yaw_deg=5.0)
+    assert prof.ok
+    assert abs(prof.yaw_deg - 5.0) < 1.0
+    assert abs(prof.width_mm - 7.0) < 0.1  # not 7 / cos(5 deg) = 7.027 ... and not smeared
+
+
+def test_tilted_and_offset_substrate(rng):
+    prof = _one(rng, tilt_x_deg=1.5, tilt_y_deg=-1.0, offset_mm=0.8)
+    assert prof.ok
+    assert abs(prof.width_mm - 7.0) < 0.1 and abs(prof.height_mm - 3.0) < 0.06
+    assert prof.extra["substrate_tilt_deg"] == pytest.approx(1.5, abs=0.2)
+
+
+@pytest.mark.parametrize("case", ["flat", "noise only", "too few", "all nan", "one column"])
+def test_no_bead_is_reported_never_made_up(rng, case):
+    x, y = np.meshgrid(np.arange(-15, 15, 0.5), np.arange(0, 2.5, 0.5))
+    x, y = x.ravel(), y.ravel()
+    z = np.zeros_like(x)
+    if case == "noise only":
+        z = rng.normal(0, 0.05, x.size)
+    pts = np.column_stack([x, y, z])
+    if case == "too few":
+        pts = pts[:7]
+    if case == "all nan":
+        pts[:] = np.nan
+    if case == "one column":
+        pts[:, 0] = 1.0
+    for method in ("fit", "gradient"):
+        prof = profile_slice(pts, ProfilerParams(method=method))
+        assert not prof.ok
+        assert prof.reason
+        assert prof.width_mm is None and prof.height_mm is None
+
+
+def test_bad_array_shape_is_explained():
+    prof = profile_slice(np.zeros((10, 2)))
+    assert not prof.ok and "(N, 3)" in prof.reason
+
+
+def test_kilometre_coordinates_are_refused(rng):
+    pts = bead_slice(rng) * 1e7
+    prof = profile_slice(pts)
+    assert not prof.ok and "mm" in prof.reason
+
+
+def test_result_has_no_nan(rng):
+    prof = profile_slice(bead_slice(rng, noise_mm=0.15, spacing_mm=0.5))
+    for key, value in prof.to_dict().items():
+        if isinstance(value, float):
+            assert math.isfinite(value), key
