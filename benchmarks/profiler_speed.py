@@ -10,6 +10,7 @@ Run: .venv/bin/python benchmarks/profiler_speed.py
 
 from __future__ import annotations
 
+import gc
 import sys
 from pathlib import Path
 
@@ -64,6 +65,10 @@ def frames(rng, K, T, w, h, n):
 
 
 def main(calls: int = 1500) -> int:
+    # Measure as the daemon runs after start-up: what was allocated so far (here: the other
+    # benchmarks' results) is frozen out of the collector, which otherwise re-walks it.
+    gc.collect()
+    gc.freeze()
     print(f"== profiler speed on {machine()}; {pin_one_core()}")
     op = numpy_op_us()
     print(f"  yardstick: one small numpy operation costs {op:.2f} us here")

@@ -17,10 +17,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
-import annotated_types as at
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
+from cellctl.config.loader import bounds_text
 from cellctl.config.schema import IDENTITY4, Settings
 
 DOC_PATH = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
@@ -145,17 +145,7 @@ def _allowed(field: FieldInfo) -> str:
         return ", ".join(f"`{a}`" for a in get_args(field.annotation))
     if field.annotation is bool:
         return "`true`, `false`"
-    bounds = []
-    for meta in field.metadata:
-        for cls, attr, sym in ((at.Ge, "ge", ">="), (at.Gt, "gt", ">"), (at.Le, "le", "<="),
-                               (at.Lt, "lt", "<")):
-            if isinstance(meta, cls):
-                bounds.append(f"{sym} {getattr(meta, attr)}")
-        if isinstance(meta, at.MinLen):
-            bounds.append(f"length >= {meta.min_length}")
-        if isinstance(meta, at.MaxLen):
-            bounds.append(f"length <= {meta.max_length}")
-    return ", ".join(bounds)
+    return ", ".join(bounds_text(field))
 
 
 def _default(value: Any) -> str:

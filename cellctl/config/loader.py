@@ -12,6 +12,7 @@ from typing import Any, Literal, get_args, get_origin
 import annotated_types as at
 import yaml
 from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 
 from cellctl.config.errors import _MISSING, ConfigError, ConfigProblem
 from cellctl.config.schema import Settings
@@ -215,21 +216,27 @@ def describe_allowed(loc: Sequence[str]) -> str:
         return f"a section with keys {', '.join(sorted(current.model_fields))}"
     extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
     text = str(extra["allowed"]) if "allowed" in extra else _type_text(current)
-    bounds = []
-    for meta in field.metadata:
-        for cls, attr, sym in ((at.Ge, "ge", ">="), (at.Gt, "gt", ">"), (at.Le, "le", "<="),
-                               (at.Lt, "lt", "<")):
-            if isinstance(meta, cls):
-                bounds.append(f"{sym} {getattr(meta, attr)}")
-        if isinstance(meta, at.MinLen):
-            bounds.append(f"at least {meta.min_length} characters")
-        if isinstance(meta, at.MaxLen):
-            bounds.append(f"at most {meta.max_length} characters")
+    bounds = bounds_text(field)
     if bounds:
         text += " " + " and ".join(bounds)
     if field.description:
         text += f"; {field.description}"
     return text
+
+
+def bounds_text(field: FieldInfo) -> list[str]:
+    """The numeric bounds and length limits of a field, as short phrases (">= 0.0")."""
+    out = []
+    for meta in field.metadata:
+        for cls, attr, sym in ((at.Ge, "ge", ">="), (at.Gt, "gt", ">"), (at.Le, "le", "<="),
+                               (at.Lt, "lt", "<")):
+            if isinstance(meta, cls):
+                out.append(f"{sym} {getattr(meta, attr)}")
+        if isinstance(meta, at.MinLen):
+            out.append(f"at least {meta.min_length} characters")
+        if isinstance(meta, at.MaxLen):
+            out.append(f"at most {meta.max_length} characters")
+    return out
 
 
 def _type_text(annotation: Any) -> str:

@@ -41,7 +41,6 @@ class CrossSection:
     sigma: float  # depth noise of one point, from the substrate bins' scatter
     h: np.ndarray  # per-point height above the substrate
     keep: np.ndarray  # per-point: survived the wild-point screen
-    substrate: np.ndarray  # per-bin (of `profile`): used for the substrate line
 
 
 def cross_section(
@@ -92,12 +91,11 @@ def cross_section(
     ok = wt > 0
     wt = wt[ok]
     px, pz = sx[ok] / wt, sz[ok] / wt
-    slope, offset, sub, sigma = _substrate_line(px, pz, wt)
+    slope, offset, sigma = _substrate_line(px, pz, wt)
     ph = pz - (slope * px + offset)
     h = z - (slope * x + offset)
     prof = Profile1D(x=px, h=ph, w=wt, bin_width=bin_width)
-    return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep,
-                        substrate=sub)
+    return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep)
 
 
 def rebin(cs: CrossSection, x: np.ndarray, bin_width: float) -> CrossSection:
@@ -112,21 +110,20 @@ def rebin(cs: CrossSection, x: np.ndarray, bin_width: float) -> CrossSection:
     ok = wt > 0
     wt = wt[ok]
     prof = Profile1D(x=sx[ok] / wt, h=sh[ok] / wt, w=wt, bin_width=bin_width)
-    sub = np.abs(prof.h) < 3.5 * cs.sigma / np.sqrt(wt)
     return CrossSection(profile=prof, slope=cs.slope, offset=cs.offset, sigma=cs.sigma, h=cs.h,
-                        keep=keep, substrate=sub)
+                        keep=keep)
 
 
 def _substrate_line(
     xb: np.ndarray, zb: np.ndarray, wb: np.ndarray, seed_quantile: float = 0.15,
     seed_band: float = 1.0,
-) -> tuple[float, float, np.ndarray, float]:
+) -> tuple[float, float, float]:
     """Weighted line through the bins on the lower envelope.
 
     Seeded at a low quantile of the bin heights, then iterated: bins clearly above the line,
     and their neighbours, are excluded (a bead's foot rises out of the noise gradually and
-    would otherwise tilt the line towards it). Returns slope, offset, the substrate-bin mask
-    and the noise of one point (bin residual scatter times sqrt(count))."""
+    would otherwise tilt the line towards it). Returns slope, offset and the noise of one
+    point (the bins' residual scatter times sqrt(count))."""
     n = zb.size
     k = min(int(seed_quantile * n), n - 1)
     scratch = zb.copy()
@@ -151,7 +148,7 @@ def _substrate_line(
         if np.count_nonzero(new) < 2:
             break
         sel = new
-    return slope, offset, sel, s
+    return slope, offset, s
 
 
 def weighted_line(x: np.ndarray, z: np.ndarray, w: np.ndarray) -> tuple[float, float]:

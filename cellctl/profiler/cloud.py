@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -70,8 +70,3 @@ def profile_cloud(
     points_mm: np.ndarray, params: ProfilerParams = DEFAULT_PARAMS, slice_mm: float | None = None
 ) -> list[SliceProfile]:
     return profile_slices(tile_slices(points_mm, slice_mm or params.slice_mm), params)
-
-
-def iter_profiles(profiles: Iterable[SliceProfile]) -> Iterable[dict]:
-    for p in profiles:
-        yield p.to_dict()

@@ -26,3 +26,15 @@ def classify_fill(
     if ratio >= params.over_min:
         return "over", ratio
     return "normal", ratio
+
+
+def fill_fields(neighbour: Neighbour | None, crest_h: float, params: FillParams) -> dict:
+    """The SliceProfile fields about the neighbour, the same for every method."""
+    fill, ratio = classify_fill(neighbour, crest_h, params)
+    return {
+        "fill": fill,
+        "fill_ratio": ratio,
+        "neighbour_side": None if neighbour is None else (
+            "left" if neighbour.side < 0 else "right"),
+        "neighbour_centre_mm": None if neighbour is None else neighbour.crest_x,
+    }

@@ -9,7 +9,7 @@ import numpy as np
 
 from cellctl.profiler.axis import axis_slope
 from cellctl.profiler.binning import CrossSection, cross_section, rebin
-from cellctl.profiler.fill import classify_fill
+from cellctl.profiler.fill import fill_fields
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.segment import Segmentation, segment
@@ -49,8 +49,8 @@ def profile_fit(
     # The bead's own extent, not the fit window: a wild point on the substrate far out would
     # have a long lever arm on a row's centroid.
     slope = axis_slope(x, y, cs.h, cs.keep, left=seg.rough_left, right=seg.rough_right,
-                       threshold=seg.threshold, ceiling=1.1 * seg.crest_h, bin_width=spacing,
-                       sigma=cs.sigma)
+                       threshold=seg.threshold, ceiling=1.1 * seg.crest_h,
+                       centre=seg.crest_x, bin_width=spacing, sigma=cs.sigma)
     max_slope = math.tan(math.radians(params.max_yaw_deg))
     slope = min(max(slope, -max_slope), max_slope)
     xs = x
@@ -76,8 +76,6 @@ def profile_fit(
     inset = cs.keep & (xs >= fit.xl + quarter) & (xs <= fit.xr - quarter)
     hin = cs.h[inset]
     mean_height = float(hin.sum()) / hin.size if hin.size else crest_h
-    fill, ratio = classify_fill(seg.neighbour, seg.crest_h, params.fill)
-    nb = seg.neighbour
     return SliceProfile(
         ok=True,
         width_mm=(fit.xr - fit.xl) * cos_yaw,
@@ -87,10 +85,7 @@ def profile_fit(
         left_edge_mm=fit.xl,
         right_edge_mm=fit.xr,
         area_mm2=fit.area() * cos_yaw,
-        fill=fill,
-        fill_ratio=ratio,
-        neighbour_side=None if nb is None else ("left" if nb.side < 0 else "right"),
-        neighbour_centre_mm=None if nb is None else nb.crest_x,
+        **fill_fields(seg.neighbour, seg.crest_h, params.fill),
         y_mm=y_mm,
         method="fit",
         shape=fit.shape.name,

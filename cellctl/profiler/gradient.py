@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from cellctl.profiler.binning import cross_section
-from cellctl.profiler.fill import classify_fill
+from cellctl.profiler.fill import fill_fields
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.segment import segment
@@ -76,10 +76,8 @@ def profile_gradient(
     area = float(np.trapezoid(col_mean[between], col_x[between])) if between.sum() > 1 else 0.0
     seg = segment(cs.profile, cs.sigma, min_bead_height=params.min_bead_height_mm,
                   expected_centre=expected_centre)
-    fill, ratio, nb = "single", None, None
-    if not isinstance(seg, str):
-        fill, ratio = classify_fill(seg.neighbour, seg.crest_h, params.fill)
-        nb = seg.neighbour
+    neighbour = None if isinstance(seg, str) else seg.neighbour
+    crest_h = 0.0 if isinstance(seg, str) else seg.crest_h
     height = mean_height if np.isfinite(mean_height) else float(col_mean[between].max())
     return SliceProfile(
         ok=True,
@@ -90,10 +88,7 @@ def profile_gradient(
         left_edge_mm=left,
         right_edge_mm=right,
         area_mm2=area,
-        fill=fill,
-        fill_ratio=ratio,
-        neighbour_side=None if nb is None else ("left" if nb.side < 0 else "right"),
-        neighbour_centre_mm=None if nb is None else nb.crest_x,
+        **fill_fields(neighbour, crest_h, params.fill),
         y_mm=y_mm,
         method="gradient",
         shape=None,

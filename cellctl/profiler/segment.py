@@ -30,7 +30,6 @@ class Neighbour:
 
 @dataclass(slots=True)
 class Segmentation:
-    crest_index: int
     crest_x: float
     crest_h: float
     rough_left: float  # outermost positions still clearly above the substrate
@@ -44,7 +43,9 @@ class Segmentation:
 def smooth(h: np.ndarray) -> np.ndarray:
     if h.size < 5:
         return h.copy()
-    padded = np.concatenate([h[:1], h[:1], h, h[-1:], h[-1:]])
+    padded = np.empty(h.size + 4)
+    padded[2:-2] = h
+    padded[:2], padded[-2:] = h[0], h[-1]
     return np.convolve(padded, _SMOOTH, mode="valid")
 
 
@@ -53,9 +54,13 @@ def find_peaks(h: np.ndarray, min_height: float, min_prominence: float) -> list[
     separating them from any higher crest (topographic prominence)."""
     # Candidates: the highest point within three bins either side (noise on a crest makes many
     # tiny local maxima; this keeps one per crest).
-    pad = np.concatenate((np.full(3, -np.inf), h, np.full(3, -np.inf)))
-    local = np.maximum.reduce([pad[:-6], pad[1:-5], pad[2:-4], pad[4:-2], pad[5:-1], pad[6:]])
-    cand = np.flatnonzero((h > local) & (h >= min_height))
+    pad = np.full(h.size + 6, -np.inf)
+    pad[3:-3] = h
+    local = np.maximum(np.maximum(pad[:-6], pad[1:-5]), pad[2:-4])
+    np.maximum(local, pad[4:-2], out=local)
+    np.maximum(local, pad[5:-1], out=local)
+    np.maximum(local, pad[6:], out=local)
+    cand = ((h > local) & (h >= min_height)).nonzero()[0]
     if cand.size == 0:
         return []
     order = cand[np.argsort(-h[cand], kind="stable")].tolist()
@@ -187,7 +192,6 @@ def segment(
         else:
             window_right = min(window_right, cut)
     return Segmentation(
-        crest_index=primary,
         crest_x=crest_x,
         crest_h=crest_h,
         rough_left=rough_left,
@@ -277,4 +281,41 @@ def _valley(
         a, b = max(lo, j - 1), min(hi, j + 1)
         j = a + int(np.argmin(h[a : b + 1]))
     vx, vh = _vertex(x, h, j)
-    return vx, max(min(vh, float(h[j])), float(h[max(lo, j - 1) : min(hi, j + 1) + 1].min()))
+    vh = max(min(vh, float(h[j])), float(h[max(lo, j - 1) : min(hi, j + 1) + 1].min()))
+    # Only a deep groove is a sharp V; near the top a groove is rounded (filled), and lines
+    # through its flanks would cross below it.
+    v = _v_bottom(x, h, j, lo, hi) if vh < 0.5 * min(float(h[lo]), float(h[hi])) else None
+    if v is not None and v[1] < vh:
+        return v
+    return vx, vh
+
+
+def _v_bottom(x: np.ndarray, h: np.ndarray, j: int, lo: int, hi: int) -> tuple[float, float] | None:
+    """Bottom of a V-shaped groove that falls between two samples: where lines through the
+    two flanks cross. The sampled minimum of a sharp groove sits up to a slope times half a
+    spacing above it (a deep underfill would read as a shallow one)."""
+    best = None
+    for split in (j, j + 1):  # bin j on the left flank, or on the right one
+        left = list(range(max(lo, split - 3), split))
+        right = list(range(split, min(hi, split + 2) + 1))
+        if len(left) < 2 or len(right) < 2:
+            continue
+        sl, il = _line(x[left], h[left])
+        sr, ir = _line(x[right], h[right])
+        if not (sl < -0.3 and sr > 0.3):  # a clear V: falling into the groove, rising out
+            continue
+        xv = (ir - il) / (sl - sr)
+        if not (x[left[-1]] <= xv <= x[right[0]]):
+            continue
+        hv = sl * xv + il
+        if best is None or hv < best[1]:
+            best = (float(xv), float(hv))
+    return best
+
+
+def _line(x: np.ndarray, h: np.ndarray) -> tuple[float, float]:
+    mx, mh = float(x.mean()), float(h.mean())
+    dx = x - mx
+    den = float(np.dot(dx, dx))
+    slope = float(np.dot(dx, h - mh)) / den if den > 0 else 0.0
+    return slope, mh - slope * mx

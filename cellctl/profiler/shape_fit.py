@@ -47,9 +47,6 @@ class ShapeFit:
     def shape(self) -> BeadShape:
         return BeadShape(describe(self.q, self.kappa), self.q, self.kappa, self.skew)
 
-    def evaluate(self, x: np.ndarray) -> np.ndarray:
-        return model(x, self.q, self.kappa, self.skew, self.xl, self.xr, self.a)
-
     def crest(self) -> tuple[float, float]:
         """Highest point of the fitted cross-section (Newton on t, in floats: this runs on
         every slice and a grid search costs more than the whole rest of the output)."""
@@ -251,16 +248,6 @@ def fit_rounded(
     rms = math.sqrt(float(np.dot(W * r, r)) / float(W.sum()))
     return ShapeFit(q=q, kappa=kappa, skew=skew, xl=xl, xr=xr, a=a, cost=cost, rms=rms,
                     n=int(X.size))
-
-
-def _finish(
-    X: np.ndarray, H: np.ndarray, W: np.ndarray, sw: np.ndarray, q: float, kappa: float,
-    skew: float, xl: float, xr: float, a: float,
-) -> ShapeFit:
-    r = H - model(X, q, kappa, skew, xl, xr, a)
-    rms = math.sqrt(float(np.dot(W * r, r)) / max(float(W.sum()), 1.0))
-    return ShapeFit(q=q, kappa=kappa, skew=skew, xl=xl, xr=xr, a=a,
-                    cost=robust_cost(r, sw), rms=rms, n=int(X.size))
 
 
 def polish_edges(

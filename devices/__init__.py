@@ -1,0 +1,1 @@
+"""Device drivers and their fakes (camera, flow actuators, robot peer); see README.md."""
