@@ -25,7 +25,7 @@ bench: setup
 	$(PY) benchmarks/run_all.py
 
 lint: setup
-	$(VENV)/bin/ruff check cellctl devices tests benchmarks
+	$(VENV)/bin/ruff check cellctl devices tests benchmarks scripts
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

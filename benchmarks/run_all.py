@@ -9,15 +9,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import clock_offset  # noqa: E402
 import fill_pairs  # noqa: E402
 import profiler_speed  # noqa: E402
+import robot_link  # noqa: E402
 import rounded_beads  # noqa: E402
 import thesis_tables  # noqa: E402
 
 
 def main() -> int:
     status = 0
-    for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed):
+    for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
+                   robot_link):
         start = time.perf_counter()
         status |= module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")

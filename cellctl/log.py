@@ -11,12 +11,24 @@ import structlog
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
+class _StderrLogger:
+    """Writes to whatever sys.stderr is when a line is logged (not when logging was set up),
+    so a replaced stderr (a test's capture, a redirected journal) is always the one used."""
+
+    def msg(self, message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    log = debug = info = warning = warn = error = critical = exception = fatal = msg
+
+
 def configure_logging(
     fmt: Literal["auto", "console", "json"] = "auto",
     level: Literal["debug", "info", "warning", "error"] = "info",
     stream=None,
 ) -> None:
-    """Route all cellctl logs to `stream` (stderr by default, so stdout stays for results)."""
+    """Route all cellctl logs to `stream`, or to stderr (so stdout stays for results)."""
+    factory = structlog.PrintLoggerFactory(file=stream) if stream is not None else (
+        lambda *args: _StderrLogger())
     stream = stream or sys.stderr
     if fmt == "auto":
         fmt = "console" if getattr(stream, "isatty", lambda: False)() else "json"
@@ -35,7 +47,7 @@ def configure_logging(
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream),
+        logger_factory=factory,
         cache_logger_on_first_use=False,
     )
 

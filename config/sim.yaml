@@ -30,3 +30,16 @@ camera:
     - [0.0, 1.0, 0.0, 0.0]
     - [0.0, 0.0, 1.0, 0.0]
     - [0.0, 0.0, 0.0, 1.0]
+
+robot:
+  # The IRC5 calls in: the daemon is the TCP server (rapid/README.md).
+  listen_host: 127.0.0.1
+  listen_port: 5115
+  allow: [127.0.0.1]      # robot addresses or CIDR networks; anything else is refused (a fault)
+  hello_timeout_s: 2.0
+  receive_timeout_s: 1.5  # silence this long: the session is dropped as stalled (> the robot's 1 s frame wait)
+  heartbeat_s: 0.25
+  max_frame_rate_hz: 5000.0
+  gap_s: 0.05             # a pause in the pose stream this long counts as a gap
+  history_s: 30.0
+  record: null            # cellctl run: append every robot message to this JSON-lines file

@@ -20,7 +20,7 @@ from typing import Any, Literal, get_args, get_origin
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from cellctl.config.loader import bounds_text
+from cellctl.config.explain import bounds_text
 from cellctl.config.schema import IDENTITY4, Settings
 
 DOC_PATH = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"

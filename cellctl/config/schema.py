@@ -5,6 +5,7 @@ Unknown keys are errors (a typo must never be silently ignored on a machine that
 
 from __future__ import annotations
 
+import ipaddress
 from typing import Literal
 
 import numpy as np
@@ -54,8 +55,53 @@ class CameraSection(_Section):
         return value
 
 
+class RobotSection(_Section):
+    """The robot link: the IRC5 calls in over TCP (the daemon is the server)."""
+
+    listen_host: str = Field(
+        "127.0.0.1", description="address the daemon listens on for the robot (the cell PC's "
+        "robot-side interface; 0.0.0.0 for all)")
+    listen_port: int = Field(5115, ge=0, le=65535,
+                             description="TCP port the robot connects to (0: any free port, for tests)")
+    allow: list[str] = Field(
+        ["127.0.0.1"], min_length=1,
+        description="robot addresses or networks (CIDR) allowed to connect; any other caller "
+        "is refused and logged as a fault")
+    hello_timeout_s: float = Field(2.0, gt=0.0, le=60.0,
+                                   description="time a new connection has to say HELLO")
+    receive_timeout_s: float = Field(
+        1.5, gt=0.0, le=60.0, description="no frame for this long and the session is dropped "
+        "as stalled (the robot reconnects)")
+    heartbeat_s: float = Field(0.25, ge=0.1, le=10.0,
+                               description="period of the daemon's heartbeat to the robot")
+    max_frame_rate_hz: float = Field(
+        5000.0, gt=0.0, le=1e6, description="a robot sending faster than this is flooding: fault, "
+        "session closed")
+    gap_s: float = Field(0.05, gt=0.0, le=10.0,
+                         description="a pause in the pose stream longer than this counts as a gap")
+    history_s: float = Field(30.0, gt=0.0, le=3600.0,
+                             description="pose history kept for lookups by exposure time")
+    record: str | None = Field(
+        None, description="`cellctl run` appends every message from the robot to this "
+        "JSON-lines file")
+
+    @field_validator("listen_host")
+    @classmethod
+    def _host(cls, value: str) -> str:
+        ipaddress.ip_address(value)  # raises ValueError naming the problem
+        return value
+
+    @field_validator("allow")
+    @classmethod
+    def _networks(cls, value: list[str]) -> list[str]:
+        for entry in value:
+            ipaddress.ip_network(entry, strict=False)
+        return value
+
+
 class Settings(_Section):
     cell: CellSection = CellSection()
     logging: LoggingSection = LoggingSection()
     profiler: ProfilerParams = ProfilerParams()
     camera: CameraSection = CameraSection()
+    robot: RobotSection = RobotSection()

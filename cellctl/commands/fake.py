@@ -1,0 +1,72 @@
+"""`cellctl fake robot --connect HOST:PORT --job FILE`: the fake IRC5 against any daemon.
+
+Useful beyond the tests: it checks a cell PC (firewall, robot.allow, port) before the robot is
+wired. It runs the job once, reconnecting if the link breaks, and prints what it sent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+
+from cellctl.config import ConfigError, Settings
+from cellctl.link.jobs import load_job
+from cellctl.link.motion import plan_job
+from cellctl.link.protocol import DEFAULT_PORT
+
+
+def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("fake", help="fake devices that speak the real protocols",
+                       description="Fake devices that speak the real bytes.")
+    kinds = p.add_subparsers(dest="device", metavar="DEVICE", required=True)
+    from devices.fake_irc5 import FAULTS
+
+    r = kinds.add_parser("robot", parents=[parent], help="a fake IRC5 that calls the daemon",
+                         description=__doc__)
+    r.add_argument("--connect", metavar="HOST:PORT", default=f"127.0.0.1:{DEFAULT_PORT}",
+                   help=f"the daemon's robot port (default 127.0.0.1:{DEFAULT_PORT})")
+    r.add_argument("--job", metavar="FILE", required=True, help="job file (config/jobs/*.yaml)")
+    r.add_argument("--rate", type=float, default=250.0, metavar="HZ", help="pose rate (default 250)")
+    r.add_argument("--jitter-ms", type=float, default=0.0,
+                   help="each frame leaves up to this long after it was stamped")
+    r.add_argument("--time-scale", type=float, default=1.0,
+                   help="run the job this many times faster than real time")
+    r.add_argument("--fault", action="append", default=[], choices=FAULTS,
+                   help="inject a fault part-way through the job (repeatable)")
+    r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    r.set_defaults(handler=run_robot)
+
+
+def run_robot(args: argparse.Namespace, settings: Settings) -> int:
+    from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
+
+    host, sep, port = args.connect.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        print(f"cellctl: --connect {args.connect!r}: expected HOST:PORT, e.g. 127.0.0.1:"
+              f"{DEFAULT_PORT}", file=sys.stderr)
+        return 2
+    for name, value, lo, hi in (("--rate", args.rate, 1.0, 2000.0),
+                                ("--jitter-ms", args.jitter_ms, 0.0, 1000.0),
+                                ("--time-scale", args.time_scale, 0.01, 1000.0)):
+        if not lo <= value <= hi:
+            print(f"cellctl: {name} {value:g}: allowed {lo:g} to {hi:g}", file=sys.stderr)
+            return 2
+    try:
+        job = load_job(args.job)
+    except ConfigError as exc:
+        print(f"cellctl: {exc}", file=sys.stderr)
+        return 2
+    trajectory = plan_job(job, rate_hz=max(args.rate, 50.0))
+    cfg = FakeRobotConfig(host=host or "127.0.0.1", port=int(port), rate_hz=args.rate,
+                          jitter_s=args.jitter_ms / 1000.0, time_scale=args.time_scale,
+                          faults=tuple(args.fault))
+    report = asyncio.run(FakeIRC5(trajectory, cfg).run())
+    summary = {"poses": report.poses, "events": report.events, "sessions": report.sessions,
+               "reconnect_ms": [round(v, 2) for v in report.reconnect_ms],
+               "rejected": report.rejected, "holds": report.holds,
+               "job_s": round(trajectory.duration_s, 2)}
+    print(json.dumps(summary) if args.json else
+          "\n".join(f"{k:13} {v}" for k, v in summary.items()))
+    return 0

@@ -1,0 +1,129 @@
+"""Operator faults: a stable code, what happened and what to do, the detail, the action taken.
+
+Every fault the daemon can raise is in CATALOGUE (docs/faults.md is generated from it and a
+test keeps them equal). A FaultLog writes each fault to the journal through structlog (JSON)
+and keeps the recent ones; a fault that repeats within `repeat_s` is counted, not re-logged
+(a flapping robot link must not flood the journal).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+from cellctl.log import get_logger
+
+Severity = Literal["info", "warning", "error", "critical"]
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    severity: Severity
+    message: str  # one line for the operator: what happened and what to do
+    cause: str  # docs: why it happens
+    fix: str  # docs: how to fix it
+
+
+CATALOGUE: dict[str, FaultSpec] = {
+    "LINK_REFUSED": FaultSpec(
+        "warning", "A computer that is not the robot tried to connect; it was refused.",
+        "A TCP connection came from an address not in robot.allow.",
+        "If it is the robot, add its address to robot.allow; otherwise find what is calling "
+        "the cell PC on the robot port."),
+    "LINK_HANDSHAKE_TIMEOUT": FaultSpec(
+        "warning", "The robot connected but never said hello; the connection was closed.",
+        "No HELLO frame within robot.hello_timeout_s of the connection.",
+        "Check that the controller runs the shipped CellctlLink module (rapid/README.md)."),
+    "LINK_BAD_VERSION": FaultSpec(
+        "error", "The robot runs another version of the cellctl RAPID modules; it was refused.",
+        "The HELLO frame's protocol version is not the daemon's.",
+        "Load the RAPID modules shipped with this cellctl version onto the controller."),
+    "LINK_BAD_FRAME": FaultSpec(
+        "error", "The robot sent a malformed message; the link was closed and will reconnect.",
+        "A frame with a bad length, an unknown type, a truncated body or an invalid field.",
+        "Reload the shipped RAPID modules; if it persists, record the link (robot.record) "
+        "and report it with the detail."),
+    "LINK_FLOOD": FaultSpec(
+        "error", "The robot sent far more messages than it should; the link was closed.",
+        "More than robot.max_frame_rate_hz frames per second.",
+        "Check the pose period in CellctlLink.sys (WaitTime)."),
+    "LINK_STALLED": FaultSpec(
+        "warning", "The robot stopped talking; the link was closed and will reconnect.",
+        "No frame for robot.receive_timeout_s (the robot program stopped, or the network).",
+        "Check the robot program is running and the network cable; it reconnects by itself."),
+    "LINK_LOST": FaultSpec(
+        "warning", "The robot closed the link; waiting for it to connect again.",
+        "The robot's socket closed (program stopped, controller restarted, cable).",
+        "None if the program was stopped on purpose; otherwise check the controller."),
+    "LINK_SEQUENCE_GAP": FaultSpec(
+        "warning", "Messages from the robot were lost; the measurements around them are uncertain.",
+        "The robot's sequence numbers skipped (or went back: duplicates, reordering).",
+        "Check the network between robot and cell PC; repeated gaps point at load on the "
+        "controller's background task."),
+    "LINK_CLOCK_JUMP": FaultSpec(
+        "info", "The robot's clock jumped; timing is re-learnt over the next seconds.",
+        "The robot timestamps went backwards or leapt (program restart, ClkReset).",
+        "None: expected after a program restart."),
+    "LINK_SUPERSEDED": FaultSpec(
+        "info", "The robot connected again; the previous link was closed.",
+        "A new session arrived while one was open (the robot restarted its link).",
+        "None."),
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    code: str
+    severity: Severity
+    message: str
+    detail: str
+    action: str
+    time: float
+    repeats: int = 0  # how many identical faults were folded into this one
+
+
+@dataclass
+class FaultLog:
+    repeat_s: float = 5.0
+    recent: deque[Fault] = field(default_factory=lambda: deque(maxlen=200))
+    counts: dict[str, int] = field(default_factory=dict)
+    _last: dict[tuple[str, str], tuple[float, int]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._log = get_logger("cellctl.faults")
+
+    def raise_fault(self, code: str, detail: str, action: str) -> Fault:
+        spec = CATALOGUE[code]
+        now = time.time()
+        self.counts[code] = self.counts.get(code, 0) + 1
+        key = (code, action)
+        last = self._last.get(key)
+        if last is not None and now - last[0] < self.repeat_s:
+            self._last[key] = (last[0], last[1] + 1)
+            return Fault(code, spec.severity, spec.message, detail, action, now, last[1] + 1)
+        repeats = last[1] if last else 0
+        self._last[key] = (now, 0)
+        fault = Fault(code, spec.severity, spec.message, detail, action, now, repeats)
+        self.recent.append(fault)
+        log = getattr(self._log, "warning" if spec.severity == "warning" else
+                      "error" if spec.severity in ("error", "critical") else "info")
+        log("fault", code=code, severity=spec.severity, message=spec.message, detail=detail,
+            action=action, **({"suppressed_repeats": repeats} if repeats else {}))
+        return fault
+
+
+def catalogue_markdown() -> str:
+    """docs/faults.md, generated: every code with its severity, message, cause and fix."""
+    lines = ["# Operator faults", "",
+             "Generated from `cellctl/faults.py` (`python scripts/gen_faults_doc.py`); a test keeps "
+             "them equal.", "",
+             "Each fault is written to the journal as one JSON line (`event: fault`) with its code, "
+             "severity, the operator message, the technical detail and the action the daemon took. "
+             "A fault that repeats within a few seconds is counted (`suppressed_repeats`), not "
+             "logged again.", ""]
+    for code, spec in CATALOGUE.items():
+        lines += [f"## {code}", "", f"- severity: {spec.severity}", f"- operator message: {spec.message}",
+                  f"- cause: {spec.cause}", f"- fix: {spec.fix}", ""]
+    return "\n".join(lines)

@@ -1,0 +1,108 @@
+MODULE CellctlPrint
+  ! cellctl job events and hold points, for the print program in the motion task (T_ROB1).
+  ! Needs CellctlProto.sys loaded in this task too. These procedures queue events into the PERS
+  ! ring; the link task (CellctlLink.sys) stamps them with robot time and sends them in order
+  ! after the poses. Nothing here waits for the daemon except a hold point while the daemon holds,
+  ! and CellctlJobStart while the link is down (WAIT_FOR_LINK); the operator can always go on.
+  !
+  ! Timing: RAPID runs ahead of the robot (the planner queues moves), so an event queued after a
+  ! move with a zone would be stamped before the robot gets there. The bead, layer and job-end
+  ! procedures therefore WaitRob \InPos first: the robot stops on that point, as a bead start or
+  ! end usually does anyway. \NoSync skips the wait; the event is then early by up to the motion
+  ! queue and the daemon has to place it by position.
+  !
+  ! Hold: a HOLD from the daemon sets ccHold; motion is held only at hold points, which are the
+  ! start of a job, a layer and a bead (and CellctlHoldPoint wherever the program calls it), with
+  ! the robot standing still and the nozzle off. A bead in progress is never stopped by cellctl.
+  !
+  !   CellctlJobStart "wall_v3" \Tool:=tNozzle \WObj:=wobjTable;
+  !   CellctlLayerStart 1;
+  !   MoveL pStart, v100, fine, tNozzle \WObj:=wobjTable;
+  !   CellctlBeadStart 1, 6, 2.5, 1, 40;   ! beadId, targetWidth mm, targetHeight mm, layer, flow
+  !   ... open the valve, MoveL along the bead ...
+  !   CellctlBeadEnd 1;
+  !   CellctlJobEnd;
+
+  LOCAL CONST bool WAIT_FOR_LINK := TRUE;   ! CellctlJobStart waits for the daemon's link ...
+  LOCAL CONST num ASK_AFTER_S := 30;         ! ... and asks the operator after this many seconds
+
+  PROC CellctlJobStart(string jobName \tooldata Tool \wobjdata WObj)
+    ! The pose stream switches to this tool and work object (tool0 / wobj0 when omitted).
+    IF Present(Tool) THEN
+      ccTool := Tool;
+    ELSE
+      ccTool := tool0;
+    ENDIF
+    IF Present(WObj) THEN
+      ccWObj := WObj;
+    ELSE
+      ccWObj := wobj0;
+    ENDIF
+    IF WAIT_FOR_LINK WaitForLink;
+    ccJobActive := TRUE;
+    CC_PushJobStart jobName;
+    CellctlHoldPoint;
+  ENDPROC
+
+  PROC CellctlJobEnd(\switch NoSync)
+    IF NOT Present(NoSync) WaitRob \InPos;
+    CC_PushJobEnd;
+    ccJobActive := FALSE;
+  ENDPROC
+
+  PROC CellctlLayerStart(num layer \switch NoSync)
+    IF NOT Present(NoSync) WaitRob \InPos;
+    CellctlHoldPoint;
+    CC_PushLayerStart layer;
+  ENDPROC
+
+  PROC CellctlBeadStart(num beadId, num targetWidth, num targetHeight, num layer, num nominalFlow
+      \switch NoSync)
+    ! Call with the robot on the bead's first point and the flow still off; start the flow after.
+    IF NOT Present(NoSync) WaitRob \InPos;
+    CellctlHoldPoint;
+    CC_PushBeadStart beadId, targetWidth, targetHeight, layer, nominalFlow;
+  ENDPROC
+
+  PROC CellctlBeadEnd(num beadId \switch NoSync)
+    IF NOT Present(NoSync) WaitRob \InPos;
+    CC_PushBeadEnd beadId;
+  ENDPROC
+
+  PROC CellctlHoldPoint()
+    ! Returns at once unless the daemon holds. While it holds, waits for RESUME; if the link is
+    ! down as well, the operator is asked every ASK_AFTER_S whether to release the hold.
+    VAR bool late := FALSE;
+    VAR num answer := 0;
+    IF NOT ccHold RETURN;
+    TPWrite "cellctl HOLD, fault " \Num:=ccHoldCode;
+    TPWrite ccHoldText;
+    TPWrite "cellctl: waiting for RESUME from the daemon";
+    WHILE ccHold DO
+      WaitUntil NOT ccHold \MaxTime:=ASK_AFTER_S \TimeFlag:=late;
+      IF late AND NOT ccLinkUp THEN
+        TPReadFK answer, "cellctl hold, and the daemon is unreachable. Release it?", stEmpty, stEmpty,
+          stEmpty, "Wait", "Release";
+        IF answer = 5 THEN
+          ccHold := FALSE;
+          TPWrite "cellctl: hold released by the operator";
+        ENDIF
+      ENDIF
+    ENDWHILE
+  ENDPROC
+
+  LOCAL PROC WaitForLink()
+    VAR bool late := FALSE;
+    VAR num answer := 0;
+    WHILE NOT ccLinkUp DO
+      TPWrite "cellctl: waiting for the daemon before the job starts";
+      WaitUntil ccLinkUp \MaxTime:=ASK_AFTER_S \TimeFlag:=late;
+      IF late THEN
+        TPReadFK answer, "cellctl daemon unreachable. Start the job unmeasured?", stEmpty, stEmpty,
+          stEmpty, "Wait", "Start";
+        IF answer = 5 RETURN;
+      ENDIF
+    ENDWHILE
+  ENDPROC
+
+ENDMODULE

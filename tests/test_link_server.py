@@ -1,0 +1,243 @@
+"""The daemon's robot link against the fake IRC5 and against hostile peers, over real sockets."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import random
+import time
+
+import numpy as np
+import pytest
+
+from cellctl.config import load_settings
+from cellctl.faults import FaultLog
+from cellctl.link.codec import FrameDecoder, encode
+from cellctl.link.jobs import load_job
+from cellctl.link.motion import plan_job
+from cellctl.link.protocol import (
+    PROTOCOL_VERSION,
+    Direction,
+    Hello,
+    Pose,
+    Reject,
+    RejectCode,
+    Welcome,
+)
+from cellctl.link.server import RobotLink
+from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
+
+JOB = "config/jobs/corners_and_curve.yaml"
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    return plan_job(load_job(JOB), rate_hz=250)
+
+
+def _settings(*overrides: str):
+    return load_settings(None, ["robot.listen_port=0", *overrides])
+
+
+async def _link(*overrides: str, **kw) -> tuple[RobotLink, FaultLog]:
+    faults = FaultLog(repeat_s=0.0)
+    link = RobotLink(_settings(*overrides).robot, faults, **kw)
+    await link.start()
+    return link, faults
+
+
+def _codes(faults: FaultLog) -> list[str]:
+    return [f.code for f in faults.recent]
+
+
+async def _fake(link: RobotLink, trajectory, **cfg) -> FakeIRC5:
+    fake = FakeIRC5(trajectory, FakeRobotConfig(port=link.port, time_scale=cfg.pop("time_scale", 25.0),
+                                                linger_s=0.05, **cfg), keep_stamps=True)
+    await asyncio.wait_for(fake.run(), 30.0)
+    await asyncio.sleep(0.05)
+    return fake
+
+
+@pytest.fixture(autouse=True)
+async def no_leaked_tasks():
+    """Fail a test that leaves tasks running (a session, a heartbeat) after it ends."""
+    yield
+    await asyncio.sleep(0.05)
+    left = [t for t in asyncio.all_tasks() if t is not asyncio.current_task() and not t.done()]
+    assert not left, f"tasks left behind: {left}"
+
+
+async def test_a_session_streams_poses_and_events_in_order(trajectory):
+    events = []
+    link, faults = await _link(on_event=events.append)
+    fake = await _fake(link, trajectory)
+    m = link.metrics
+    assert m.poses == fake.report.poses and m.events == fake.report.events > 0
+    assert m.seq_gaps == 0 and m.duplicates == 0
+    kinds = [e.NAME for e in events]
+    assert kinds[0] == "JOB_START" and kinds[-1] == "JOB_END"
+    assert kinds.count("BEAD_START") == kinds.count("BEAD_END") == 2
+    times = [e.robot_time for e in events]
+    assert times == sorted(times)
+    assert _codes(faults) == ["LINK_LOST"]  # the fake hangs up at the end of its job
+    # where was the tool: at the last pose's PC time the buffer answers with that pose
+    last = link.buffer.latest()
+    assert last is not None
+    hit = link.buffer.pose_at(last.pc_t - 0.001)
+    assert hit is not None and np.linalg.norm(hit.position - last.position) < 5.0
+    await link.close()
+
+
+async def test_a_caller_not_allowed_is_refused(trajectory):
+    link, faults = await _link("robot.allow=[10.1.2.3]")
+    reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+    assert await asyncio.wait_for(reader.read(), 2.0) == b""  # closed at once, nothing said
+    writer.close()
+    await asyncio.sleep(0.05)
+    assert _codes(faults) == ["LINK_REFUSED"] and link.metrics.refused == 1
+    assert "10.1.2.3" in faults.recent[0].detail and "127.0.0.1" in faults.recent[0].detail
+    await link.close()
+
+
+async def test_another_version_is_rejected_then_the_right_one_served(trajectory):
+    link, faults = await _link()
+    fake = await _fake(link, trajectory, faults=("bad-version",))
+    assert fake.report.rejected and "version" in fake.report.rejected[0]
+    assert "LINK_BAD_VERSION" in _codes(faults)
+    assert fake.report.sessions == 1 and link.metrics.poses == fake.report.poses
+    await link.close()
+
+
+@pytest.mark.parametrize("fault, code", [("garbage", "LINK_BAD_FRAME"),
+                                         ("clock-jump", "LINK_CLOCK_JUMP")])
+async def test_faults_are_reported_and_the_link_recovers(trajectory, fault, code):
+    link, faults = await _link()
+    fake = await _fake(link, trajectory, faults=(fault,))
+    assert code in _codes(faults)
+    assert link.metrics.poses >= 0.9 * fake.report.poses
+    await link.close()
+
+
+async def test_duplicates_and_reordering_are_counted_not_stored(trajectory):
+    link, faults = await _link()
+    await _fake(link, trajectory, faults=("duplicate", "out-of-order"))
+    assert link.metrics.duplicates >= 2
+    assert "LINK_SEQUENCE_GAP" in _codes(faults)  # the reordered frame arrives as a gap first
+    await link.close()
+
+
+async def test_a_dropped_link_reconnects_fast(trajectory):
+    link, faults = await _link()
+    fake = await _fake(link, trajectory, faults=("drop",))
+    assert fake.report.sessions == 2 and link.metrics.reconnects == 1
+    assert fake.report.reconnect_ms and fake.report.reconnect_ms[0] < 100.0
+    await link.close()
+
+
+async def test_stall_closes_the_session(trajectory):
+    link, faults = await _link("robot.receive_timeout_s=0.3")
+    await _fake(link, trajectory, faults=("stall",))
+    assert "LINK_STALLED" in _codes(faults)
+    await link.close()
+
+
+async def test_flood_closes_the_session(trajectory):
+    link, faults = await _link("robot.max_frame_rate_hz=2000")
+    await _fake(link, trajectory, faults=("flood",))
+    assert "LINK_FLOOD" in _codes(faults)
+    await link.close()
+
+
+async def test_silent_caller_times_out():
+    link, faults = await _link("robot.hello_timeout_s=0.2")
+    reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+    t0 = time.monotonic()
+    assert await asyncio.wait_for(reader.read(), 2.0) == b""
+    assert time.monotonic() - t0 < 1.0
+    writer.close()
+    assert _codes(faults) == ["LINK_HANDSHAKE_TIMEOUT"]
+    await link.close()
+
+
+async def test_first_frame_must_be_hello():
+    link, faults = await _link()
+    reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+    writer.write(encode(Pose(1, 0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0), 0))
+    data = await asyncio.wait_for(reader.read(), 2.0)
+    (frame,) = FrameDecoder(accept=Direction.DAEMON_TO_ROBOT).feed(data)
+    assert isinstance(frame.message, Reject) and frame.message.code == RejectCode.PROTOCOL
+    writer.close()
+    assert _codes(faults) == ["LINK_BAD_FRAME"]
+    await link.close()
+
+
+async def test_second_robot_is_busy_and_same_robot_supersedes():
+    link, faults = await _link("robot.allow=[127.0.0.0/8]")
+
+    async def hello(local: str):
+        reader, writer = await asyncio.open_connection("127.0.0.1", link.port, local_addr=(local, 0))
+        writer.write(encode(Hello(PROTOCOL_VERSION, 0, "c", "r", "T_ROB1"), 0))
+        data = await asyncio.wait_for(reader.read(64), 2.0)
+        return reader, writer, FrameDecoder(accept=Direction.DAEMON_TO_ROBOT).feed(data)[0].message
+
+    r1, w1, m1 = await hello("127.0.0.1")
+    assert isinstance(m1, Welcome)
+    r2, w2, m2 = await hello("127.0.0.2")
+    assert isinstance(m2, Reject) and m2.code == RejectCode.BUSY
+    r3, w3, m3 = await hello("127.0.0.1")
+    assert isinstance(m3, Welcome)
+    assert await asyncio.wait_for(r1.read(), 2.0) is not None  # the old session was closed
+    assert "LINK_SUPERSEDED" in _codes(faults)
+    for w in (w1, w2, w3):
+        w.close()
+    await link.close()
+
+
+async def test_hold_is_honoured_at_the_next_bead_and_resume_releases(trajectory):
+    events = []
+    link, faults = await _link(on_event=events.append)
+    fake = FakeIRC5(trajectory, FakeRobotConfig(port=link.port, time_scale=25.0, linger_s=0.05))
+    task = asyncio.create_task(fake.run())
+    while not link.connected:
+        await asyncio.sleep(0.01)
+    assert await link.hold(7, "nozzle check")
+    await asyncio.sleep(0.5)
+    starts_while_held = sum(e.NAME == "BEAD_START" for e in events)
+    await asyncio.sleep(0.3)
+    assert sum(e.NAME == "BEAD_START" for e in events) == starts_while_held
+    assert await link.resume()
+    await asyncio.wait_for(task, 30.0)
+    assert fake.report.holds == 1
+    assert sum(e.NAME == "BEAD_START" for e in events) == 2
+    await link.close()
+
+
+async def test_hostile_streams_never_stop_the_server(trajectory):
+    """Random and mutated frames over many connections: every one ends in a fault or a clean
+    close, the server keeps serving, and a good session still works afterwards."""
+    link, faults = await _link()
+    rng = random.Random(7)
+    good = [encode(Hello(PROTOCOL_VERSION, 0, "c", "r", "T_ROB1"), 0)] + [
+        encode(Pose(5, i * 4000, 1.0, 2.0, 3.0, 1.0, 0.0, 0.0, 0.0), i + 1) for i in range(40)]
+    sent = 0
+    for n in range(250):
+        frames = [bytearray(f) for f in good]
+        for f in frames[1 if n % 3 else 0:]:
+            if rng.random() < 0.3:
+                for _ in range(rng.randint(1, 4)):
+                    f[rng.randrange(len(f))] = rng.randrange(256)
+        if n % 7 == 0:
+            frames.append(bytearray(rng.randbytes(rng.randint(1, 3000))))
+        reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+        writer.write(b"".join(frames))
+        sent += len(frames)
+        with contextlib.suppress(ConnectionError, OSError):
+            await asyncio.wait_for(writer.drain(), 1.0)
+        writer.close()
+    assert sent >= 10000
+    await asyncio.sleep(0.3)
+    assert link._session is None or link._session.welcomed
+    assert {"LINK_BAD_FRAME"} <= set(_codes(faults))
+    fake = await _fake(link, trajectory)
+    assert fake.report.sessions == 1 and link.metrics.poses > 0
+    await link.close()
