@@ -19,13 +19,22 @@ def check(name: str, ok: bool, detail: str) -> bool:
 
 
 def pin_one_core() -> str:
-    """Run on one core (the last), as the targets are stated for one core."""
+    """Run on one core (the last), as the targets are stated for one core; `unpin()` after."""
     try:
         cpus = sorted(os.sched_getaffinity(0))
+        _SAVED.append(set(cpus))
         os.sched_setaffinity(0, {cpus[-1]})
         return f"pinned to cpu {cpus[-1]} of {len(cpus)}"
     except (AttributeError, OSError):
         return "not pinned"
+
+
+def unpin() -> None:
+    if _SAVED:
+        os.sched_setaffinity(0, _SAVED.pop())
+
+
+_SAVED: list[set[int]] = []
 
 
 def machine() -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from _common import check, machine, numpy_op_us, pin_one_core, summary, timings_us  # noqa: E402
+from _common import check, machine, numpy_op_us, pin_one_core, summary, timings_us, unpin  # noqa: E402
 
 from cellctl.profiler import PARABOLIC, ProfilerParams, ShapeLearner, profile_slice  # noqa: E402
 from cellctl.profiler.frame import profile_frame  # noqa: E402
@@ -105,6 +105,7 @@ def main(calls: int = 1500) -> int:
         check(f"{name} frame <= 2 ms median", med <= 2000.0,
               f"{med / 1000:.2f} ms median, {p99 / 1000:.2f} ms p99; "
               f"{THESIS_MS * 1000 / med:.0f}x faster than the thesis's {THESIS_MS} ms")
+    unpin()
     return summary()
 
 
