@@ -50,6 +50,21 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
 
 
+def hiccups(seconds: float = 3.0, over_ms: float = 1.0) -> tuple[float, float, float]:
+    """The machine's noise floor: a tight loop that only reads the clock, and the times it was
+    held up by more than `over_ms` (by the hypervisor or the kernel, as nothing else runs in
+    it). Returns (hiccups per second, the longest in ms, the share of time lost)."""
+    end = time.perf_counter() + seconds
+    last, count, longest, lost = time.perf_counter(), 0, 0.0, 0.0
+    while last < end:
+        now = time.perf_counter()
+        gap = now - last
+        if gap > over_ms / 1000.0:
+            count, longest, lost = count + 1, max(longest, gap), lost + gap
+        last = now
+    return count / seconds, longest * 1000.0, lost / seconds
+
+
 def timings_us(fn: Callable[[], object], calls: int, warmup: int = 20) -> np.ndarray:
     for _ in range(warmup):
         fn()
