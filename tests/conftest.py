@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from cellctl.sim.beads import Bead, Sampling, Surface, sample
+
+# CI runs the same examples every time (a red CI must be reproducible); a developer's run
+# explores new ones and keeps what fails in .hypothesis/ (set HYPOTHESIS_PROFILE=ci to match CI).
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("dev", print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
 
 @pytest.fixture

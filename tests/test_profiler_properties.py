@@ -65,3 +65,12 @@ def test_degenerate_layouts(n, value, seed):
     for pts in (same, dup, line):
         for params in PARAMS:
             _check(profile_slice(pts, params))
+
+
+def test_a_slice_narrower_than_a_nanometre_is_refused_not_crashed() -> None:
+    """Found by hypothesis: a denormal x spread made 1 / bin_width overflow in the binning."""
+    pts = np.zeros((20, 3))
+    pts[0, 0] = 2.22507386e-313
+    for method in ("fit", "gradient"):
+        r = profile_slice(pts, ProfilerParams(method=method))
+        assert not r.ok and "share one x position" in r.reason

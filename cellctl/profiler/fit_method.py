@@ -15,7 +15,7 @@ from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.segment import Segmentation, segment
 from cellctl.profiler.shape_fit import ShapeFit, fit_box, fit_rounded, initial_edges, polish_edges
 from cellctl.profiler.shapes import BOX, ELLIPTICAL, PARABOLIC, BeadShape
-from cellctl.profiler.spacing import point_spacing
+from cellctl.profiler.spacing import MIN_SPACING_MM, point_spacing
 
 
 def profile_fit(
@@ -38,8 +38,9 @@ def profile_fit(
 
     x_lo, x_hi, y_lo, y_hi = extent
     spacing = point_spacing(n_points, x_hi - x_lo, y_hi - y_lo)
-    if not spacing > 0:
-        return fail("all points share one x position: no cross-section to measure")
+    if not spacing >= MIN_SPACING_MM:
+        return fail(f"all points share one x position (point spacing {spacing:.3g} mm; need >= "
+                    f"{MIN_SPACING_MM:g} mm): no cross-section to measure")
     bin_width = 0.5 * spacing
     cs = cross_section(x, z, bin_width)
     seg = _segment(cs, params, expected_centre, neighbour_hint)

@@ -17,7 +17,7 @@ from cellctl.profiler.fill import fill_fields
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.segment import segment
-from cellctl.profiler.spacing import point_spacing
+from cellctl.profiler.spacing import MIN_SPACING_MM, point_spacing
 
 _KERNELS = {
     "sobel": np.array([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]),
@@ -40,8 +40,9 @@ def profile_gradient(
         return failed(reason, method="gradient", n_points=n_points, y_mm=y_mm)
 
     s = point_spacing(x.size, float(x.max() - x.min()), float(y.max() - y.min()))
-    if not s > 0:
-        return fail("all points share one x position: no cross-section to measure")
+    if not s >= MIN_SPACING_MM:
+        return fail(f"all points share one x position (point spacing {s:.3g} mm; need >= "
+                    f"{MIN_SPACING_MM:g} mm): no cross-section to measure")
     # The thesis calibrated the substrate plane once with RANSAC; the per-slice substrate of
     # the fit method is the same correction without the start-up step (and a fair comparison).
     cs = cross_section(x, z, s)

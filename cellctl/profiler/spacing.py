@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import math
 
+# Below this the points carry no cross-section (a nanometre: far under any depth camera's
+# resolution), and 1 / spacing would overflow in the binning.
+MIN_SPACING_MM = 1e-6
+
 
 def point_spacing(n: int, px: float, py: float) -> float:
     """Solve (px + s)(py + s) = N s^2 for s, where px, py are the slice's extents in x and y.
