@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import signal
 from pathlib import Path
@@ -73,6 +74,10 @@ async def serve(settings: Settings, for_s: float | None = None) -> int:
                   port=settings.robot.listen_port, error=str(exc),
                   hint="is another daemon listening there? set robot.listen_port")
         return 1
+    # What start-up allocated lives as long as the daemon: freeze it, so the collector's full
+    # passes skip it and stop showing up as millisecond stalls in the pose path.
+    gc.collect()
+    gc.freeze()
     log.info("daemon_started", cell=settings.cell.name, recording=settings.robot.record)
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(stop.wait(), for_s) if for_s else await stop.wait()
