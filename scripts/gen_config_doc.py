@@ -9,7 +9,6 @@ completed by NOTES below for what a field description cannot say (cross-field ru
 
 from __future__ import annotations
 
-import argparse
 import sys
 import types
 import typing
@@ -17,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
+from _generated import write_or_check
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
@@ -176,20 +176,7 @@ def _cell(text: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true",
-                        help=f"exit 1 if {DOC_PATH.name} is not what the schema renders")
-    args = parser.parse_args(argv)
-    text = render()
-    if args.check:
-        current = DOC_PATH.read_text(encoding="utf-8") if DOC_PATH.exists() else ""
-        if current != text:
-            print(f"{DOC_PATH} is stale: run scripts/gen_config_doc.py", file=sys.stderr)
-            return 1
-        return 0
-    DOC_PATH.write_text(text, encoding="utf-8")
-    print(f"wrote {DOC_PATH}")
-    return 0
+    return write_or_check(__doc__.splitlines()[0], DOC_PATH, render, "gen_config_doc.py", argv)
 
 
 if __name__ == "__main__":

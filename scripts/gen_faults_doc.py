@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+
+from _generated import write_or_check
 
 from cellctl.faults import catalogue_markdown
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "faults.md"
 
 if __name__ == "__main__":
-    OUT.write_text(catalogue_markdown(), encoding="utf-8")
-    print(f"wrote {OUT}")
+    sys.exit(write_or_check(__doc__.splitlines()[0], OUT, catalogue_markdown, "gen_faults_doc.py"))

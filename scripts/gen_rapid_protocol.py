@@ -13,9 +13,10 @@ Usage: .venv/bin/python scripts/gen_rapid_protocol.py [--check]
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
+
+from _generated import write_or_check
 
 from cellctl.link import protocol as p
 from cellctl.link.protocol import Direction, FieldSpec, Message, Wire
@@ -393,19 +394,7 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help=f"exit 1 if {OUT_PATH.name} is stale")
-    args = parser.parse_args(argv)
-    text = render()
-    if args.check:
-        current = OUT_PATH.read_text(encoding="utf-8") if OUT_PATH.exists() else ""
-        if current != text:
-            print(f"{OUT_PATH} is stale: run scripts/gen_rapid_protocol.py", file=sys.stderr)
-            return 1
-        return 0
-    OUT_PATH.write_text(text, encoding="utf-8")
-    print(f"wrote {OUT_PATH}")
-    return 0
+    return write_or_check(__doc__.splitlines()[0], OUT_PATH, render, "gen_rapid_protocol.py", argv)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import textwrap
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import yaml
 from cellctl.cli import main
 from cellctl.config import ConfigError, Settings, default_config_path, load_settings
 from cellctl.config import parse_override as parse
+from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM = ROOT / "config" / "sim.yaml"
@@ -452,15 +452,6 @@ def test_every_command_rejects_a_bad_config(
 # --- docs/configuration.md ---------------------------------------------------------------
 
 
-def _doc_generator():
-    path = ROOT / "scripts" / "gen_config_doc.py"
-    spec = importlib.util.spec_from_file_location("gen_config_doc", path)
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _schema_keys(model: type = Settings, prefix: str = "") -> list[str]:
     """Every dotted key, sections included; independent of the generator on purpose."""
     keys = []
@@ -481,7 +472,7 @@ def test_doc_mentions_every_key() -> None:
 
 
 def test_doc_is_what_the_schema_renders() -> None:
-    generator = _doc_generator()
+    generator = load_script("gen_config_doc")
     assert generator.dotted_keys() == _schema_keys()
     assert DOC.read_text(encoding="utf-8") == generator.render(), (
         "docs/configuration.md is stale: run .venv/bin/python scripts/gen_config_doc.py"

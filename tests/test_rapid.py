@@ -11,7 +11,6 @@ the controller).
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import math
 import re
 import struct
@@ -25,6 +24,7 @@ from lark.exceptions import UnexpectedEOF, UnexpectedInput
 
 from cellctl.link import MESSAGES, Direction, decode, encode
 from cellctl.link.protocol import EVENT_WRAP, MAX_TEXT, Message, Wire
+from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 RAPID = ROOT / "rapid"
@@ -404,17 +404,8 @@ def test_readme_names_the_configuration_constants(modules: dict[str, Module]) ->
 # --- the generated module is current -------------------------------------------------------------------
 
 
-def _generator():
-    path = ROOT / "scripts" / "gen_rapid_protocol.py"
-    spec = importlib.util.spec_from_file_location("gen_rapid_protocol", path)
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_shipped_proto_is_what_the_generator_renders() -> None:
-    assert PROTO.read_text(encoding="latin-1") == _generator().render(), (
+    assert PROTO.read_text(encoding="latin-1") == load_script("gen_rapid_protocol").render(), (
         "rapid/CellctlProto.sys is stale: run .venv/bin/python scripts/gen_rapid_protocol.py")
 
 
