@@ -73,9 +73,6 @@ class LatestFrameSlot(Generic[T]):
         while not self._full:
             if self._closed is not None:
                 raise SlotClosed(self._closed)
+            self._ready.clear()
             await self._ready.wait()
-            if not self._full and self._closed is None:
-                self._ready.clear()
-        item = self.take_nowait()
-        assert item is not None or not self._full
-        return item  # type: ignore[return-value]
+        return self.take_nowait()  # type: ignore[return-value]  # full, so an item
