@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -74,10 +75,10 @@ class LinkMetrics:
     last_frame_pc: float | None = None
     pose_rate_hz: float = 0.0
     round_trip_ms: float | None = None
-    latency_ms: list[float] = field(default_factory=list)  # recent read -> buffer, ms
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))  # recent read -> buffer, ms
 
     def snapshot(self) -> dict:
-        lat = np.asarray(self.latency_ms[-2000:]) if self.latency_ms else None
+        lat = np.asarray(self.latency_ms) if self.latency_ms else None
         out = {k: v for k, v in self.__dict__.items() if k != "latency_ms"}
         if lat is not None and lat.size:
             out["latency_p50_ms"] = float(np.percentile(lat, 50))
@@ -385,8 +386,6 @@ class _Session:
                                       np.array((msg.q1, msg.q2, msg.q3, msg.q4)), seq))
         m.poses += 1
         t_done = time.monotonic()
-        if len(m.latency_ms) > 20000:
-            del m.latency_ms[:10000]
         m.latency_ms.append((t_done - t_read) * 1000.0)
         if link.trace is not None:
             link.trace(seq, t_read, t_done, time.thread_time() - self._cpu_read)
