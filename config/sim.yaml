@@ -109,3 +109,14 @@ actuator:
 store:
   path: cellctl-runs.sqlite   # the run database (relative: the working directory)
   durable: false              # true: fsync every slice (power-cut safe, a few ms each)
+
+control:
+  enabled: true               # false: feedforward only (open loop); slices are still kept
+  nominal_speed_mm_s: 25.0    # the tool speed the program's nominal_flow is meant for
+  rate_hz: 100.0              # controller ticks per second (a usable slice ticks it at once)
+  stale_slices: 8             # no usable slice for this many marks while laying: safe value
+  layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
+  fill_gain: 0.0              # fill-ratio correction beside the neighbour (0: off, see docs/control.md)
+
+service:
+  control_socket: cellctl.sock  # `cellctl status` asks here (Unix socket, 0660; relative: the working directory)

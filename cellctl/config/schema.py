@@ -266,6 +266,36 @@ class StoreSection(_Section):
                           "cut loses nothing either, at a few ms per slice")
 
 
+class ControlSection(_Section):
+    """Flow control in the daemon (docs/control.md). The controller's plant model (valve lag,
+    transport delay) is in `actuator`; this is what it does with it."""
+
+    enabled: bool = Field(True, description="false: feedforward only, the measurements are "
+                          "kept but do not correct the flow (open loop)")
+    nominal_speed_mm_s: float = Field(
+        25.0, gt=0.0, le=1000.0, description="the tool speed the print program's nominal_flow "
+        "(BEAD_START) is meant for; with the target area it gives the process gain the "
+        "feedforward starts from, which the feedback then learns")
+    rate_hz: float = Field(100.0, ge=10.0, le=1000.0, description="controller ticks per second "
+                           "(a usable slice also ticks it at once)")
+    stale_slices: int = Field(8, ge=2, le=1000, description="no usable slice for this many "
+                              "marks of travel while laying: CONTROL_STALE, the safe value")
+    layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
+                                 "spot in layer n raises the flow over it in layer n+1")
+    fill_gain: float = Field(0.0, ge=0.0, le=1.0, description="share of a fill-ratio error "
+                             "beside the neighbour corrected per slice (0: off; it does not "
+                             "meet its target yet, benchmarks/fill_control.py)")
+
+
+class ServiceSection(_Section):
+    """The daemon as a service (systemd/cellctl.service, docs/service.md)."""
+
+    control_socket: str = Field(
+        "cellctl.sock", min_length=1, description="the local control socket `cellctl status` "
+        "asks (a Unix socket, mode 0660: no network exposure); relative paths are from the "
+        "daemon's working directory")
+
+
 class Settings(_Section):
     cell: CellSection = CellSection()
     logging: LoggingSection = LoggingSection()
@@ -275,6 +305,8 @@ class Settings(_Section):
     robot: RobotSection = RobotSection()
     actuator: ActuatorSection = ActuatorSection()
     store: StoreSection = StoreSection()
+    control: ControlSection = ControlSection()
+    service: ServiceSection = ServiceSection()
 
     @model_validator(mode="after")
     def _actuator_bounds(self) -> Settings:

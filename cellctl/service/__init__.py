@@ -1,0 +1,1 @@
+"""The daemon: wiring of link, camera, profiler, controller and actuator; systemd; the control socket."""
