@@ -121,8 +121,9 @@ class Fault:
     message: str
     detail: str
     action: str
-    time: float
+    time: float  # wall clock (s since the epoch): what an operator reads
     repeats: int = 0  # how many identical faults were folded into this one
+    monotonic: float = 0.0  # time.monotonic(): the clock every other record in the store uses
 
 
 @dataclass
@@ -137,16 +138,17 @@ class FaultLog:
 
     def raise_fault(self, code: str, detail: str, action: str) -> Fault:
         spec = CATALOGUE[code]
-        now = time.time()
+        now, mono = time.time(), time.monotonic()
         self.counts[code] = self.counts.get(code, 0) + 1
         key = (code, action)
         last = self._last.get(key)
         if last is not None and now - last[0] < self.repeat_s:
             self._last[key] = (last[0], last[1] + 1)
-            return Fault(code, spec.severity, spec.message, detail, action, now, last[1] + 1)
+            return Fault(code, spec.severity, spec.message, detail, action, now, last[1] + 1,
+                         mono)
         repeats = last[1] if last else 0
         self._last[key] = (now, 0)
-        fault = Fault(code, spec.severity, spec.message, detail, action, now, repeats)
+        fault = Fault(code, spec.severity, spec.message, detail, action, now, repeats, mono)
         self.recent.append(fault)
         log = getattr(self._log, "warning" if spec.severity == "warning" else
                       "error" if spec.severity in ("error", "critical") else "info")

@@ -227,7 +227,7 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     for c in controller.corrections:
         store.add_correction(c.t, c.cause, c.gain_estimate, c.detail)
     for f in faults.recent:
-        store.add_fault(f.time, f.code, f.severity, f.message, f.detail, f.action, f.repeats)
+        store.add_fault(f.monotonic, f.code, f.severity, f.message, f.detail, f.action, f.repeats)
     store.finish()
     return _score(scenario, closed_loop, traj, process, service, faults, store, wall0)
 

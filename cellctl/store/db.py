@@ -26,7 +26,7 @@ from typing import Any
 SLICE_COLUMNS = (
     "run_id", "bead_id", "layer", "idx", "s_mm", "t", "x_mm", "y_mm", "z_mm", "width_mm",
     "height_mm", "area_mm2", "centre_mm", "fill", "ok", "reason", "flow_cmd", "latency_ms",
-    "speed_mm_s", "behind_mm", "top_z_mm", "turn_deg", "frame",
+    "speed_mm_s", "behind_mm", "top_z_mm", "turn_deg", "frame", "actuator_latency_ms",
 )
 
 MIGRATIONS: tuple[str, ...] = (
@@ -85,6 +85,12 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX slices_by_time ON slices (run_id, t);
     CREATE INDEX faults_by_time ON faults (run_id, t);
     """,
+    # 1 -> 2: every `t` is the PC's monotonic clock; a run knows its offset to the wall clock
+    # (wall = t + mono_offset_s), and a slice the latency to the actuator write it caused
+    """
+    ALTER TABLE runs ADD COLUMN mono_offset_s REAL;
+    ALTER TABLE slices ADD COLUMN actuator_latency_ms REAL;
+    """,
 )
 
 
@@ -132,6 +138,7 @@ class RunStore:
         self.path = Path(path)
         self.db = connect(self.path, durable=durable)
         now = time.time()
+        self.mono_offset_s = now - time.monotonic()
         # a run still 'running' was interrupted (the daemon was killed): say so
         self.interrupted = [r["id"] for r in self.db.execute(
             "SELECT id FROM runs WHERE state = 'running'")]
@@ -139,8 +146,9 @@ class RunStore:
             self.db.execute("UPDATE runs SET state = 'interrupted', ended = COALESCE(ended, ?) "
                             "WHERE state = 'running'", (now,))
             cur = self.db.execute(
-                "INSERT INTO runs (started, state, cell, settings, note) VALUES (?, 'running', "
-                "?, ?, ?)", (now, cell, json.dumps(settings), note))
+                "INSERT INTO runs (started, state, cell, settings, note, mono_offset_s) VALUES "
+                "(?, 'running', ?, ?, ?, ?)", (now, cell, json.dumps(settings), note,
+                                              self.mono_offset_s))
         self.run_id = int(cur.lastrowid)
         self.slices = 0
         self.flow_cmd: float | None = None  # the setpoint in force, stored with each slice
@@ -182,9 +190,17 @@ class RunStore:
 
     def add_fault(self, t: float, code: str, severity: str, message: str, detail: str,
                   action: str, repeats: int = 0) -> None:
+        """`t` on the monotonic clock, like every other record (Fault.monotonic)."""
         with self.db:
             self.db.execute("INSERT INTO faults VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                             (self.run_id, t, code, severity, message, detail, action, repeats))
+
+    def set_actuator_latency(self, bead_id: int, idx: int, latency_ms: float) -> None:
+        """The latency from the slice's frame to the actuator write it caused, known only
+        after the write (the slice itself was committed before)."""
+        with self.db:
+            self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
+                            "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
 
     def finish(self, state: str = "finished") -> None:
         with self.db:
