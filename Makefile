@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup demo test bench lint clean
+.PHONY: setup demo test bench lint clean install
 
 setup: $(STAMP)
 
@@ -29,3 +29,7 @@ lint: setup
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# The systemd service on the cell PC (docs/service.md); as root. INSTALL_ARGS=--dry-run to preview.
+install:
+	scripts/install.sh $(INSTALL_ARGS)

@@ -13,18 +13,22 @@ from cellctl.commands import (
     check_config,
     demo,
     fake,
+    faults,
     profile,
     record,
     replay,
+    report,
     run,
     runs,
     simulate,
+    status,
     valve,
 )
 from cellctl.config import ConfigError, load_settings
 from cellctl.log import configure_logging
 
-COMMANDS = (run, simulate, record, replay, runs, profile, check_config, calibrate, fake, demo, valve)
+COMMANDS = (run, simulate, record, replay, runs, report, faults, status, profile, check_config,
+            calibrate, fake, demo, valve)
 
 
 def common_options() -> argparse.ArgumentParser:

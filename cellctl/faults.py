@@ -8,10 +8,13 @@ and keeps the recent ones; a fault that repeats within `repeat_s` is counted, no
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 from cellctl.log import get_logger
 
@@ -83,6 +86,25 @@ CATALOGUE: dict[str, FaultSpec] = {
         "No frame within camera.read_timeout_s (cable, USB bus reset, camera overheated), or "
         "the stream failed.",
         "Check the camera's USB cable and port; restart the daemon once it is back."),
+    "LINK_LISTEN_FAILED": FaultSpec(
+        "critical", "The daemon cannot open the robot's port; it stops.",
+        "robot.listen_host:listen_port is taken (another daemon, a second `cellctl run`) or "
+        "the address is not on this PC.",
+        "Stop the other daemon (`systemctl status cellctl`), or set robot.listen_port / "
+        "robot.listen_host; the detail names the address and the error."),
+    "ACTUATOR_UNAVAILABLE": FaultSpec(
+        "critical", "The flow actuator did not answer at start-up; the daemon stops.",
+        "The valve, dispenser or power source could not be reached or did not take the safe "
+        "value: cable, power, address (actuator.host/port/device/unit_id), or it is busy with "
+        "another client.",
+        "Check it with `cellctl valve get --config FILE`; the detail names the device and the "
+        "error. The daemon is started again by systemd and goes on once it answers."),
+    "CONTROL_SOCKET_FAILED": FaultSpec(
+        "critical", "The daemon cannot open its control socket; it stops.",
+        "service.control_socket is in a directory the daemon may not write, or another daemon "
+        "answers there.",
+        "Stop the other daemon, or set service.control_socket (the unit uses "
+        "/run/cellctl/cellctl.sock, its RuntimeDirectory)."),
     "CONTROL_STALE": FaultSpec(
         "error", "No bead measurement for too long: flow set to its safe value.",
         "While a bead was laid, no usable slice came for the configured number of marks "
@@ -124,37 +146,138 @@ class Fault:
     time: float  # wall clock (s since the epoch): what an operator reads
     repeats: int = 0  # how many identical faults were folded into this one
     monotonic: float = 0.0  # time.monotonic(): the clock every other record in the store uses
+    summary: bool = False  # True: a flush() summary of folded repeats, not an occurrence itself
+
+
+FaultListener = Callable[[Fault], None]
+
+
+class FaultSink(Protocol):
+    """What store_listener needs: cellctl.store.RunStore.add_fault."""
+
+    def add_fault(self, t: float, code: str, severity: str, message: str, detail: str,
+                  action: str, repeats: int = 0) -> None: ...
+
+
+def store_listener(store: FaultSink) -> FaultListener:
+    """A FaultLog listener that writes every logged fault to the run store, on the store's
+    monotonic timeline (so faults line up with slices and events)."""
+
+    def write(f: Fault) -> None:
+        store.add_fault(f.monotonic, f.code, f.severity, f.message, f.detail, f.action, f.repeats)
+
+    return write
+
+
+@dataclass
+class _Pending:
+    """Per (code, action): when it was last logged and what was folded since."""
+
+    logged_mono: float
+    repeats: int = 0
+    detail: str = ""  # the last folded fault's detail
+    folded_mono: float = 0.0  # and when it came
 
 
 @dataclass
 class FaultLog:
+    """Logs faults (journal, `recent`, listeners), folding repeats within `repeat_s`.
+
+    A fault whose (code, action) was logged less than `repeat_s` ago is counted, not logged;
+    the next one logged after the window carries that count in `repeats`, and flush() logs a
+    summary for counts that no later fault has carried yet (call it periodically and at
+    shutdown, or the last burst of a flapping fault is known only to `counts`).
+    """
+
     repeat_s: float = 5.0
     recent: deque[Fault] = field(default_factory=lambda: deque(maxlen=200))
     counts: dict[str, int] = field(default_factory=dict)
-    _last: dict[tuple[str, str], tuple[float, int]] = field(default_factory=dict)
+    _last: dict[tuple[str, str], _Pending] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._log = get_logger("cellctl.faults")
+        self._listeners: list[FaultListener] = []
+        # the link (asyncio), the camera thread and the control loop all raise faults
+        self._lock = threading.Lock()
+
+    def subscribe(self, listener: FaultListener) -> Callable[[], None]:
+        """Pass every logged fault (not the folded repeats) to `listener`, e.g.
+        store_listener(store). Returns the function that unsubscribes it."""
+        with self._lock:
+            self._listeners.append(listener)
+
+        def unsubscribe() -> None:
+            with self._lock, contextlib.suppress(ValueError):
+                self._listeners.remove(listener)
+
+        return unsubscribe
+
+    def counts_snapshot(self) -> dict[str, int]:
+        """A copy of `counts` safe to take while other threads raise faults (for status)."""
+        with self._lock:
+            return dict(self.counts)
 
     def raise_fault(self, code: str, detail: str, action: str) -> Fault:
         spec = CATALOGUE[code]
         now, mono = time.time(), time.monotonic()
-        self.counts[code] = self.counts.get(code, 0) + 1
         key = (code, action)
-        last = self._last.get(key)
-        if last is not None and now - last[0] < self.repeat_s:
-            self._last[key] = (last[0], last[1] + 1)
-            return Fault(code, spec.severity, spec.message, detail, action, now, last[1] + 1,
-                         mono)
-        repeats = last[1] if last else 0
-        self._last[key] = (now, 0)
-        fault = Fault(code, spec.severity, spec.message, detail, action, now, repeats, mono)
-        self.recent.append(fault)
-        log = getattr(self._log, "warning" if spec.severity == "warning" else
-                      "error" if spec.severity in ("error", "critical") else "info")
-        log("fault", code=code, severity=spec.severity, message=spec.message, detail=detail,
-            action=action, **({"suppressed_repeats": repeats} if repeats else {}))
+        with self._lock:
+            self.counts[code] = self.counts.get(code, 0) + 1
+            last = self._last.get(key)
+            # the window is on the monotonic clock: a wall-clock step must not unfold or
+            # fold faults
+            if last is not None and mono - last.logged_mono < self.repeat_s:
+                last.repeats += 1
+                last.detail, last.folded_mono = detail, mono
+                return Fault(code, spec.severity, spec.message, detail, action, now,
+                             last.repeats, mono)
+            repeats = last.repeats if last else 0
+            self._last[key] = _Pending(mono)
+            fault = Fault(code, spec.severity, spec.message, detail, action, now, repeats, mono)
+            self.recent.append(fault)
+        self._emit(fault)
         return fault
+
+    def flush(self, *, due_only: bool = False) -> list[Fault]:
+        """Log one summary Fault per (code, action) with repeats folded since it was last
+        logged (`repeats` = that count, `summary` = True, the last folded detail and time);
+        its window restarts. `due_only`: only keys whose window has passed (a periodic
+        flush that does not shorten the window)."""
+        mono = time.monotonic()
+        out: list[Fault] = []
+        with self._lock:
+            for (code, action), p in self._last.items():
+                if not p.repeats or (due_only and mono - p.logged_mono < self.repeat_s):
+                    continue
+                spec = CATALOGUE[code]
+                detail = f"{p.repeats} repeats folded since it was last logged; last: {p.detail}"
+                out.append(Fault(code, spec.severity, spec.message, detail, action,
+                                 time.time() - (mono - p.folded_mono), p.repeats, p.folded_mono,
+                                 summary=True))
+                self._last[(code, action)] = _Pending(mono)
+            self.recent.extend(out)
+        for fault in out:
+            self._emit(fault)
+        return out
+
+    def _emit(self, fault: Fault) -> None:
+        """Journal first, then the listeners; a listener that fails (a full disk, a closed
+        store) is logged and skipped: it must not stop fault handling."""
+        log = getattr(self._log, "warning" if fault.severity == "warning" else
+                      "error" if fault.severity in ("error", "critical") else "info")
+        log("fault", code=fault.code, severity=fault.severity, message=fault.message,
+            detail=fault.detail, action=fault.action,
+            **({"suppressed_repeats": fault.repeats} if fault.repeats else {}),
+            **({"summary": True} if fault.summary else {}))
+        with self._lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            try:
+                listener(fault)
+            except Exception as exc:  # any failure of a listener is contained
+                self._log.error("fault listener failed", code=fault.code,
+                                listener=getattr(listener, "__qualname__", repr(listener)),
+                                error=f"{type(exc).__name__}: {exc}", exc_info=True)
 
 
 def catalogue_markdown() -> str:
@@ -164,8 +287,10 @@ def catalogue_markdown() -> str:
              "them equal.", "",
              "Each fault is written to the journal as one JSON line (`event: fault`) with its code, "
              "severity, the operator message, the technical detail and the action the daemon took. "
-             "A fault that repeats within a few seconds is counted (`suppressed_repeats`), not "
-             "logged again.", ""]
+             "A fault that repeats within a few seconds is counted, not logged again: the next one "
+             "logged carries the count (`suppressed_repeats`), and a summary (`summary: true`) "
+             "is logged for a count no later fault carried. The daemon also writes every logged "
+             "fault to the run store's `faults` table (`cellctl faults`).", ""]
     for code, spec in CATALOGUE.items():
         lines += [f"## {code}", "", f"- severity: {spec.severity}", f"- operator message: {spec.message}",
                   f"- cause: {spec.cause}", f"- fix: {spec.fix}", ""]

@@ -14,6 +14,12 @@ from cellctl.link.motion import plan_job
 from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
 
 
+def _state_in(directory) -> list[str]:
+    """The daemon's run database and control socket in the test's directory."""
+    return [f"store.path={directory / 'runs.sqlite'}",
+            f"service.control_socket={directory / 'c.sock'}"]
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -22,7 +28,8 @@ def _free_port() -> int:
 
 async def test_run_records_every_robot_message(tmp_path):
     port, record = _free_port(), tmp_path / "robot.jsonl"
-    settings = load_settings(None, [f"robot.listen_port={port}", f"robot.record={record}"])
+    settings = load_settings(None, [f"robot.listen_port={port}", f"robot.record={record}",
+                                    *_state_in(tmp_path)])
     daemon = asyncio.create_task(serve(settings, for_s=3.0))
     await asyncio.sleep(0.2)
     traj = plan_job(load_job("config/jobs/corners_and_curve.yaml"), rate_hz=250)
@@ -48,11 +55,12 @@ def test_fake_robot_names_a_bad_job_file(tmp_path, capsys):
     assert str(bad) in err and "layers" in err
 
 
-def test_fake_robot_against_a_daemon(capsys):
+def test_fake_robot_against_a_daemon(capsys, tmp_path):
     port = _free_port()
 
     async def both() -> None:
-        daemon = asyncio.create_task(serve(load_settings(None, [f"robot.listen_port={port}"]),
+        daemon = asyncio.create_task(serve(load_settings(None, [f"robot.listen_port={port}",
+                                                                *_state_in(tmp_path)]),
                                            for_s=4.0))
         await asyncio.sleep(0.2)
         code = await asyncio.to_thread(main, [

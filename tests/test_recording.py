@@ -151,7 +151,8 @@ def test_record_with_a_realsense_but_no_sdk_or_camera_explains(tmp_path: Path, c
 
 def test_the_daemon_starts_without_the_camera_extra_and_says_what_to_do(tmp_path: Path) -> None:
     """`cellctl run` with camera.driver: realsense but no pyrealsense2: a CAMERA_UNAVAILABLE
-    fault naming the extra, and the robot link still served."""
+    fault naming the extra, and the daemon stops (exit 1; systemd starts it again) rather
+    than claim to run a cell it cannot see."""
     import os
     import subprocess
     import sys
@@ -161,13 +162,17 @@ def test_the_daemon_starts_without_the_camera_extra_and_says_what_to_do(tmp_path
     proc = subprocess.run(
         [sys.executable, "-m", "cellctl", "run", "--for-s", "0.5", "--set",
          "camera.driver=realsense", "--set", "robot.listen_port=0", "--set",
-         "logging.format=json"], capture_output=True, text=True, env=env, timeout=60)
-    assert proc.returncode == 0, proc.stderr
+         "logging.format=json", "--set", f"store.path={tmp_path / 'runs.sqlite'}", "--set",
+         f"service.control_socket={tmp_path / 'c.sock'}"], capture_output=True, text=True,
+        env=env, timeout=60)
+    assert proc.returncode == 1, proc.stderr
     lines = [json.loads(t) for t in proc.stderr.splitlines() if t.startswith("{")]
     fault = next(x for x in lines if x.get("code") == "CAMERA_UNAVAILABLE")
     assert "pip install 'cellctl[realsense]'" in fault["detail"]
-    assert fault["action"] == "serving the robot link without measuring"
-    assert any(x.get("event") == "daemon_started" and x["measuring"] is False for x in lines)
+    assert fault["action"].startswith("the daemon stops")
+    assert not any(x.get("event") == "daemon_started" for x in lines)
+    # the actuator came up first and was left at its safe value; the run is in the store
+    assert any(x.get("event") == "daemon_stopped" for x in lines)
 
 
 def test_plane_calibration_on_a_recorded_frame_finds_the_mount_error(tmp_path: Path,

@@ -66,6 +66,7 @@ def slice_record(cap: Capture, prof: SliceProfile, info: BeadInfo, now_pc_t: flo
         "top_z_mm": (None if p.get("top_z_mm") is None else round(
             1000.0 * float((geometry or cap.geometry).origin[2]) + p["top_z_mm"], 4)),
         "latency_ms": round((now_pc_t - cap.frame.arrival_pc_t) * 1e3, 3),
+        "t_arrival": round(cap.frame.arrival_pc_t, 6),  # the frame reached the PC
     }
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
@@ -41,7 +41,8 @@ class CaptureService:
     def __init__(self, settings: Settings, buffer: PoseBuffer, camera: DepthCamera,
                  faults: FaultLog, *, sink: Callable[[dict[str, Any]], None] | None = None,
                  record_to: str | None = None, record_all_frames: bool = False,
-                 store: RunStore | None = None) -> None:
+                 store: RunStore | None = None, keep_results: bool = True,
+                 after_frame: Callable[[], Awaitable[None]] | None = None) -> None:
         self.settings = settings
         self.buffer = buffer
         self.camera = camera
@@ -52,7 +53,11 @@ class CaptureService:
         self.recorder: RecordingWriter | None = None
         self.pipeline: CapturePipeline | None = None
         self.pump: CameraPump | None = None
+        # every record, for a run that scores itself (simulate, record); the daemon runs for
+        # days and keeps its records in the store only
         self.results: list[dict[str, Any]] = []
+        self._keep = keep_results
+        self.after_frame = after_frame  # awaited after each frame's slices (the control step)
         self.store = store  # every slice and gap committed before the next is taken
 
     # --- link callbacks (the link's reader calls these, in the loop) -----------------------
@@ -96,7 +101,8 @@ class CaptureService:
     def _emit(self, record: dict[str, Any]) -> None:
         if self._sink is not None:  # first: it may add what it knows (the flow command)
             self._sink(record)
-        self.results.append(record)
+        if self._keep:
+            self.results.append(record)
         if self.store is not None:
             self.store.add_record(record)
         if self.recorder is not None:
@@ -123,6 +129,8 @@ class CaptureService:
                     self.faults.raise_fault("CAMERA_FAILED", str(exc), "no more slices measured")
                     return
                 await self._process(frame)
+                if self.after_frame is not None:
+                    await self.after_frame()
         finally:
             for task in (getter, stopper):
                 if task is not None and not task.done():

@@ -1,11 +1,13 @@
-"""`cellctl run`: the cell daemon. It serves the robot link and, with a real camera
-(`camera.driver: realsense`), measures every slice (docs/capture.md); flow control joins it in
-a later issue. A camera that cannot start (the extra missing, nothing plugged in) is a
-CAMERA_UNAVAILABLE fault that says what to do; the daemon keeps serving the robot. The fake
-camera renders the simulated cell, which `cellctl record` runs.
+"""`cellctl run`: the cell daemon (cellctl/service/daemon.py). It serves the robot link,
+measures every slice with the configured camera, corrects the flow through the configured
+actuator, and keeps everything in the run database; `cellctl status` asks it over its control
+socket. With `camera.driver: fake` there is nothing to measure (the simulated camera renders
+the simulated cell, which `cellctl simulate` runs): the daemon serves and records the robot
+link only.
 
-Stops cleanly on SIGINT or SIGTERM: the camera is stopped, the link closed and the recording
-flushed.
+Start-up checks every device and stops at the first that fails, with a fault that says what
+to do (exit status 1; under systemd it is started again). SIGINT or SIGTERM: the safe flow is
+written first, then the store is flushed, then the links are closed.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ import contextlib
 import gc
 import json
 import signal
+import sys
 from pathlib import Path
 from typing import IO
 
 from cellctl.config import Settings
 from cellctl.faults import FaultLog
 from cellctl.link.codec import Frame
-from cellctl.link.server import RobotLink
 from cellctl.log import get_logger
 
 log = get_logger("cellctl.run")
@@ -63,57 +65,62 @@ class Recorder:
 
 
 async def serve(settings: Settings, for_s: float | None = None) -> int:
-    from cellctl.capture.service import CaptureService
-    from cellctl.link.server import pose_state
+    """The daemon until SIGINT/SIGTERM (or `for_s`); the exit status."""
+    from cellctl.service.daemon import CellDaemon, StartupError
+    from cellctl.service.notify import SystemdNotifier
+    from cellctl.store import RunStore, StoreError
     from devices.camera import CameraError
-    from devices.factory import make_camera
+    from devices.factory import make_actuator, make_camera
 
     faults = FaultLog()
+    measuring = settings.camera.driver != "fake"
+    if not measuring:
+        log.info("no_camera", detail="camera.driver is fake: the simulated camera renders the "
+                 "simulated cell, which `cellctl simulate` runs; this daemon serves and records "
+                 "the robot link and measures nothing")
+    try:
+        camera = make_camera(settings.camera) if measuring else None
+    except CameraError as exc:
+        faults.raise_fault("CAMERA_UNAVAILABLE", str(exc), "the daemon stops")
+        return 1
+    try:
+        store = RunStore(settings.store.path, cell=settings.cell.name,
+                         settings=settings.model_dump(mode="json", by_alias=True),
+                         durable=settings.store.durable, note="cellctl run")
+    except StoreError as exc:
+        print(f"cellctl: {exc}", file=sys.stderr)
+        return 1
     recorder = Recorder(Path(settings.robot.record)) if settings.robot.record else None
-    clock, buffer = pose_state(settings.robot)
-    capture: CaptureService | None = None
-    link = RobotLink(settings.robot, faults, buffer=buffer, clock=clock, on_frame=recorder,
-                     on_event=lambda m: capture and capture.on_robot_event(m))
+    notifier = SystemdNotifier()
+    daemon = CellDaemon(settings, camera=camera,
+                        actuator=make_actuator(settings.actuator) if measuring else None,
+                        store=store, faults=faults, notifier=notifier,
+                        control_socket=settings.service.control_socket, on_frame=recorder)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     try:
-        await link.start()
-    except OSError as exc:
-        log.error("robot_link_failed", host=settings.robot.listen_host,
-                  port=settings.robot.listen_port, error=str(exc),
-                  hint="is another daemon listening there? set robot.listen_port")
-        return 1
-    capture_task: asyncio.Task | None = None
-    if settings.camera.driver == "fake":
-        log.info("no_camera", detail="camera.driver is fake: the simulated camera renders the "
-                 "simulated cell, which `cellctl record` runs; this daemon measures nothing")
-    else:
         try:
-            service = CaptureService(settings, buffer, make_camera(settings.camera), faults)
-            await service.start()
-            capture = service
-            capture_task = asyncio.create_task(service.run(stop), name="capture")
-        except CameraError as exc:
-            faults.raise_fault("CAMERA_UNAVAILABLE", str(exc),
-                               "serving the robot link without measuring")
-    # What start-up allocated lives as long as the daemon: freeze it, so the collector's full
-    # passes skip it and stop showing up as millisecond stalls in the pose path.
-    gc.collect()
-    gc.freeze()
-    log.info("daemon_started", cell=settings.cell.name, recording=settings.robot.record,
-             measuring=capture is not None)
-    with contextlib.suppress(TimeoutError):
-        await asyncio.wait_for(stop.wait(), for_s) if for_s else await stop.wait()
-    stop.set()
-    if capture is not None:
-        if capture_task is not None:
-            await capture_task
-        await capture.close()
-    await link.close()
-    if recorder is not None:
-        recorder.close()
-    log.info("daemon_stopped", **link.metrics.snapshot())
+            await daemon.start()
+        except StartupError:
+            return 1
+        # What start-up allocated lives as long as the daemon: freeze it, so the collector's
+        # full passes skip it and stop showing up as millisecond stalls in the pose path.
+        gc.collect()
+        gc.freeze()
+        if for_s:
+            loop.call_later(for_s, stop.set)
+        try:
+            await daemon.run(stop)
+        finally:
+            await daemon.shutdown()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(sig)
+        if recorder is not None:
+            recorder.close()
+        notifier.close()
     return 0

@@ -3,8 +3,9 @@
 The daemon's own link, capture pipeline, profiler, control loop, Modbus driver and run
 database run against fake devices that speak the real protocols: a fake IRC5 over TCP, a fake
 camera rendering the part the process simulator lays, and a fake valve that is a pymodbus
-server on loopback. It ends with a summary. `--list` names the scenarios, `--open-loop` runs
-one without feedback, and `--json` prints the summary as one object.
+server on loopback. It ends with a summary and a report (`cellctl report`, docs/report.md).
+`--list` names the scenarios, `--open-loop` runs one without feedback, and `--json` prints
+the summary as one object.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     p.add_argument("--open-loop", action="store_true", help="feedforward only, no feedback")
     p.add_argument("--out", metavar="DIR", default=None,
-                   help="put the run database there (default: store.path)")
+                   help="put the run database and the report there (default: the database at "
+                   "store.path, the report beside it)")
+    p.add_argument("--no-report", action="store_true", help="skip the report (PNG + HTML)")
     p.add_argument("--json", action="store_true", help="end with one JSON summary object")
     p.set_defaults(handler=run)
 
@@ -58,6 +61,12 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
                                   db_path=db, progress=progress))
     if sys.stderr.isatty() and not args.json:
         print(file=sys.stderr)
+    if not args.no_report and result.run_id is not None:
+        from cellctl.report import write_report
+
+        db_path = Path(result.run_db)
+        result.report = str(write_report(db_path, result.run_id,
+                                         db_path.parent / f"report-{result.run_id}"))
     summary = result.summary()
     print(json.dumps(summary) if args.json else
           "\n".join(f"{k:24} {v}" for k, v in summary.items()))

@@ -20,7 +20,6 @@ controller's clamp and slew limit, and by the driver's own clamp.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -71,7 +70,9 @@ class ControlLoop:
                  speed: SpeedSource, *, rate_hz: float = 100.0, spacing_mm: float = 2.5,
                  stale_slices: int = 8, min_stale_s: float = 1.0, refresh_s: float = 0.2,
                  write_timeout_s: float = 0.5, clock: Callable[[], float] = time.monotonic,
-                 link_up: Callable[[], bool] | None = None) -> None:
+                 link_up: Callable[[], bool] | None = None,
+                 area_scale: Callable[[], float] | None = None,
+                 after_step: Callable[[float, bool], None] | None = None) -> None:
         self.controller = controller
         self.actuator = actuator
         self.faults = faults
@@ -84,6 +85,12 @@ class ControlLoop:
         self.write_timeout_s = write_timeout_s
         self.clock = clock
         self.link_up_fn = link_up  # polled each tick: the robot link's state
+        self.area_scale_fn = area_scale  # polled each tick: the geometry corrections' factor
+        # after each step: (time the step ended, whether it wrote). The daemon stamps the
+        # slices the step acted on with their latency to the actuator, and feeds the watchdog.
+        self.after_step = after_step
+        self._kick = asyncio.Event()
+        self._stepping = asyncio.Lock()  # a step now (after a slice) and the tick never overlap
         self.counters = LoopCounters()
         self.laying = False
         self.link_up = True
@@ -122,6 +129,11 @@ class ControlLoop:
                                     slice_mm) is not None:
             self.counters.slices_used += 1
 
+    def kick(self) -> None:
+        """Step now rather than at the next tick: a slice moved the estimate, and its
+        correction should reach the actuator within the frame, not a tick later."""
+        self._kick.set()
+
     def link_lost(self) -> None:
         self.link_up = False
         self._go_safe_soon("link", "CONTROL_LINK_LOST", "the robot link is down")
@@ -144,13 +156,33 @@ class ControlLoop:
                 if delay < -self.period:  # fell behind (a stall): do not catch up in a burst
                     next_t = self.clock()
                     delay = 0.0
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), max(delay, 0.0))
+                await self._sleep(stop, max(delay, 0.0))
         finally:
             await self.go_safe("stop")
 
+    async def _sleep(self, stop: asyncio.Event, delay: float) -> None:
+        """Until the next tick, a kick or the stop, whichever comes first."""
+        if self._kick.is_set() or stop.is_set():
+            self._kick.clear()
+            return
+        waits = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(self._kick.wait())]
+        try:
+            await asyncio.wait(waits, timeout=delay, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
+            self._kick.clear()
+
     async def step(self) -> None:
-        """One tick: check the safety rules, run the controller, write if needed."""
+        """One tick: check the safety rules, run the controller, write if needed. Also
+        called at once by whoever just fed a slice (the daemon's capture path), so a
+        correction goes out within the frame that measured it."""
+        async with self._stepping:
+            wrote = await self._step()
+            if self.after_step is not None:
+                self.after_step(self.clock(), wrote)
+
+    async def _step(self) -> bool:
         now = self.clock()
         self.counters.ticks += 1
         if self.link_up_fn is not None:
@@ -165,10 +197,13 @@ class ControlLoop:
         else:
             sample = self.speed()
             v, a = sample if sample is not None else (0.0, 0.0)
+            if self.area_scale_fn is not None:
+                self.controller.area_scale = self.area_scale_fn()
             u = self.controller.tick(now, v, a, laying=self.laying and sample is not None)
         if (self._written is None or abs(u - self._written) >= self.actuator.info.resolution
                 or now - self._written_t >= self.refresh_s):
-            await self._write(u, now)
+            return await self._write(u, now)
+        return False
 
     def _check_stale(self, now: float) -> None:
         if not self.laying or self.safe_reason is not None:
@@ -192,7 +227,8 @@ class ControlLoop:
             self.faults.raise_fault(code, detail, f"flow set to the safe value "
                                     f"{self.actuator.info.safe_value:g} {self.actuator.info.unit}")
 
-    async def _write(self, u: float, now: float) -> None:
+    async def _write(self, u: float, now: float) -> bool:
+        """True when the actuator took the value."""
         try:
             got = await asyncio.wait_for(self.actuator.write(u), self.write_timeout_s)
             self._written, self._written_t = got, now
@@ -200,16 +236,23 @@ class ControlLoop:
             if self.safe_reason == "actuator":  # it answers again: control resumes
                 self.safe_reason = None
                 log.info("control_resumed", reason="the actuator answers again")
+            return True
         except (ActuatorError, TimeoutError) as exc:
             self.counters.write_errors += 1
             self.faults.raise_fault("ACTUATOR_FAILED", f"{self.actuator.info.address}: {exc}",
                                     "trying the safe value")
             if self.safe_reason is None:
                 self.safe_reason = "actuator"
-            await self.go_safe("actuator")
+            await self._go_safe("actuator")
+            return False
 
     async def go_safe(self, cause: str) -> None:
-        """Write the safe value now (best effort: a failure is logged, not raised)."""
+        """Write the safe value now (best effort: a failure is logged, not raised). After a
+        step in flight, never before it: the last value the device gets is the safe one."""
+        async with self._stepping:
+            await self._go_safe(cause)
+
+    async def _go_safe(self, cause: str) -> None:
         self.controller.safe(self.clock(), cause)
         try:
             await asyncio.wait_for(self.actuator.go_safe(), self.write_timeout_s)

@@ -150,6 +150,11 @@ class RobotLink:
         self._session = None
 
     @property
+    def serving(self) -> bool:
+        """The listening socket is open (whether or not the robot is connected)."""
+        return self._server is not None and self._server.is_serving()
+
+    @property
     def connected(self) -> bool:
         return self._session is not None and self._session.welcomed
 

@@ -15,8 +15,10 @@ a dropped robot link, a camera that stalls, a valve that stops answering.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,18 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from cellctl.capture.service import CaptureService
 from cellctl.config.schema import Settings
-from cellctl.control.flow import FlowController
-from cellctl.control.geometry import GeometryCorrection, GeometryParams
-from cellctl.control.loop import ControlLoop, PoseSpeed
 from cellctl.faults import FaultLog
 from cellctl.link.jobs import Job, load_job
 from cellctl.link.motion import plan_job
-from cellctl.link.protocol import BeadEnd, BeadStart, Message
-from cellctl.link.server import RobotLink, pose_state
 from cellctl.log import get_logger
-from cellctl.sim.closed_loop import controller_params, target_area, usable_for_control
+from cellctl.service.daemon import CellDaemon, StartupError
+from cellctl.sim.closed_loop import target_area
+from cellctl.sim.peers import PeerThread
 from cellctl.sim.process import ProcessSim, clog, drift
 from cellctl.sim.scene import TrajectoryScene
 from cellctl.store import RunStore
@@ -55,6 +53,8 @@ SCENARIOS: dict[str, str] = {
 
 
 PITCH_MM = 7.0
+RECOVERY_S = 1.0  # the issue's clog target: back within 0.2 mm in <= 1 s
+CLOG_S = 2.0
 
 
 def cell_job(pitch_error_mm: float = 0.0) -> Job:
@@ -90,6 +90,12 @@ class CellResult:
     run_db: str = ""
     run_id: int | None = None
     report: str | None = None
+    # what the valve really held, from the process's side: seconds of bead laying at the
+    # safe value (a fault's action reached the device)
+    safe_while_laying_s: float = 0.0
+    # the width error outside the first RECOVERY_S after each step of a disturbance (a
+    # clog's onset and its clearing): what the loop holds once it has recovered
+    width_rms_settled_mm: float = math.nan
 
     def summary(self) -> dict[str, Any]:
         def r(v: float) -> float | None:
@@ -102,7 +108,9 @@ class CellResult:
                 "width_max_abs_error_mm": r(self.width_max_abs_error_mm),
                 "faults": self.faults, "latency_p99_ms": r(self.latency_p99_ms),
                 "wall_s": round(self.wall_s, 1), "run_db": self.run_db, "run_id": self.run_id,
-                "report": self.report}
+                "report": self.report,
+                "safe_while_laying_s": round(self.safe_while_laying_s, 2),
+                "width_rms_settled_mm": r(self.width_rms_settled_mm)}
 
 
 async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
@@ -120,139 +128,122 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
            if scenario == "speed-ramp" else cell_job(1.5 if scenario == "underfill" else 0.0))
     traj = plan_job(job)
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
-    faults = FaultLog()
-    clock, buffer = pose_state(settings.robot)
+    if not closed_loop:
+        settings = settings.model_copy(update={
+            "control": settings.control.model_copy(update={"enabled": False})})
 
-    # the valve: a real Modbus TCP server on loopback, written through the real driver
+    # the valve: a real Modbus TCP server on loopback, written through the real driver; it,
+    # the robot and the process run on their own loop (sim/peers.py)
+    peers = PeerThread()
     act_cfg = settings.actuator.model_copy(update={"driver": "modbus-tcp", "host": "127.0.0.1"})
     valve = FakeValve(act_cfg, port=0)
-    await valve.start()
+    try:
+        await peers.call(valve.start())
+    except BaseException:
+        peers.close()
+        raise
     actuator = ModbusActuator(act_cfg.model_copy(update={"port": valve.port}))
-    await actuator.connect()
 
-    gain = target_area(traj.beads[0]) * traj.beads[0].speed_mm_s / traj.beads[0].nominal_flow
-    disturbances = ()
+    b0 = traj.beads[0]
+    gain = target_area(b0) * b0.speed_mm_s / b0.nominal_flow
+    disturbances, edges = (), ()
     if scenario == "flow-drift":
         disturbances = (drift(0.3, t0, t1 - t0),)
     elif scenario == "clog":
-        disturbances = (clog(0.5, t0 + (t1 - t0) / 3, 2.0),)
-    b0 = traj.beads[0]
+        t_clog = t0 + (t1 - t0) / 3
+        disturbances, edges = (clog(0.5, t_clog, CLOG_S),), (t_clog, t_clog + CLOG_S)
     process = ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
                          aspect=b0.width_mm / b0.height_mm, disturbances=disturbances,
                          max_area_mm2=2.0 * target_area(b0))
-
     scene = TrajectoryScene(traj, raster_mm=settings.camera.fake.raster_mm,
                             margin_mm=footprint_margin_mm(settings.camera),
                             bead_size=process.bead_size)
-    controller = FlowController(controller_params(settings))
-    # layer to layer on; the fill correction off: it does not meet its target yet
-    # (benchmarks/fill_control.py, docs/control.md)
-    geometry = GeometryCorrection(GeometryParams(fill_gain=0.0))
     store = RunStore(db_path or settings.store.path, cell=settings.cell.name,
                      settings=settings.model_dump(mode="json", by_alias=True),
                      durable=settings.store.durable, note=f"cellctl simulate {scenario}")
-    service: CaptureService | None = None
-    loop_ctl: ControlLoop | None = None
-
-    def on_event(msg: Message) -> None:
-        if service is not None:
-            service.on_robot_event(msg)
-        if isinstance(msg, BeadStart) and loop_ctl is not None:
-            area = (2.0 / 3.0) * msg.target_width * msg.target_height
-            loop_ctl.bead_start(area, msg.nominal_flow, _bead_speed(traj, msg.bead_id))
-            geometry.start_bead(msg.layer, msg.target_height)
-            store.add_bead(msg.bead_id, msg.layer, msg.target_width, msg.target_height,
-                           msg.nominal_flow, time.monotonic())
-        elif isinstance(msg, BeadEnd) and loop_ctl is not None:
-            loop_ctl.bead_end()
-        store.add_event(time.monotonic(), msg.NAME)
-
-    link = RobotLink(settings.robot.model_copy(update={"listen_port": 0}), faults,
-                     buffer=buffer, clock=clock, on_event=on_event)
-    await link.start()
-    robot_faults = ("drop",) if scenario == "robot-disconnect" else ()
-    robot = FakeIRC5(traj, FakeRobotConfig(host="127.0.0.1", port=link.port,
-                                           faults=robot_faults, fault_at=0.45))
-    camera = FakeDepthCamera(settings.camera, scene, robot.program_time)
-
-    def sink(record: dict) -> None:
-        if record["type"] != "slice":
-            return
-        record["flow_cmd"] = loop_ctl.controller.last_command if loop_ctl else None
-        if record["turn_deg"] < 10.0:
-            geometry.on_slice(record)
-        if loop_ctl is not None and record["ok"]:
-            loop_ctl.seen()
-        if closed_loop and usable_for_control(record) and loop_ctl is not None:
-            loop_ctl.slice(clock.to_pc(record["laid_robot_t"]), record["speed_laid_mm_s"],
-                           record["area_mm2"], settings.profiler.slice_mm)
-
-    service = CaptureService(settings, buffer, camera, faults, sink=sink, store=store)
-
-    pose_speed = PoseSpeed(buffer)
-
-    def speed() -> tuple[float, float] | None:
-        return pose_speed() if clock.ready else None
-
-    loop_ctl = ControlLoop(controller, actuator, faults, speed,
-                           spacing_mm=settings.capture.spacing_mm,
-                           link_up=lambda: link.connected)
-    stop = asyncio.Event()
-    robot_task = asyncio.create_task(robot.run(), name="fake-robot")
-    await service.start()
-    tasks = [asyncio.create_task(service.run(stop), name="capture"),
-             asyncio.create_task(loop_ctl.run(stop), name="control"),
-             asyncio.create_task(_process(process, traj, robot, valve, stop), name="process"),
-             asyncio.create_task(_inject(scenario, camera, valve, robot, t0, t1, stop),
-                                 name="faults")]
+    robot: FakeIRC5 | None = None
+    camera = FakeDepthCamera(settings.camera, scene,
+                             lambda now: robot.program_time(now) if robot else t0)
+    speeds = {b.id: b.speed_mm_s for b in traj.beads}
+    daemon = CellDaemon(settings, camera=camera, actuator=actuator, store=store,
+                        faults=FaultLog(), robot_port=0, keep_results=True,
+                        bead_speed=lambda msg: speeds[msg.bead_id])
     try:
-        while not robot_task.done():
+        await daemon.start()
+    except StartupError:
+        await peers.call(valve.close())
+        peers.close()
+        raise
+    robot_faults = ("drop",) if scenario == "robot-disconnect" else ()
+    robot = FakeIRC5(traj, FakeRobotConfig(host="127.0.0.1", port=daemon.link.port,
+                                           faults=robot_faults, fault_at=0.45))
+    stop = asyncio.Event()
+    peers_stop = threading.Event()
+    robot_run = asyncio.wrap_future(peers.submit(robot.run()))
+    watch = ValveWatch(settings.actuator.safe_value)
+    peer_tasks = [peers.submit(_process(process, traj, robot, valve, peers_stop, watch)),
+                  peers.submit(_inject(scenario, camera, valve, robot, traj, peers_stop))]
+    daemon_run = asyncio.create_task(daemon.run(stop), name="daemon")
+    try:
+        while not robot_run.done():
             await asyncio.sleep(0.25)
             if progress is not None:
                 progress(min(max((robot.program_time(time.monotonic()) - t0) / (t1 - t0), 0.0), 1.0))
         await asyncio.sleep(0.5)  # the last marks after the job's end
     finally:
         stop.set()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        await service.close()
-        await actuator.close()
-        await valve.close()
-        await link.close()
-        if not robot_task.done():
-            robot_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await robot_task
-    for c in controller.corrections:
-        store.add_correction(c.t, c.cause, c.gain_estimate, c.detail)
-    for f in faults.recent:
-        store.add_fault(f.monotonic, f.code, f.severity, f.message, f.detail, f.action, f.repeats)
-    store.finish()
-    return _score(scenario, closed_loop, traj, process, service, faults, store, wall0)
+        peers_stop.set()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon_run
+        await daemon.shutdown()
+        for fut in peer_tasks:
+            with contextlib.suppress(asyncio.CancelledError, concurrent.futures.CancelledError):
+                await asyncio.wrap_future(fut)
+        if not robot_run.done():
+            robot_run.cancel()
+        with contextlib.suppress(asyncio.CancelledError, concurrent.futures.CancelledError):
+            await robot_run
+        await peers.call(valve.close())
+        peers.close()
+    result = _score(scenario, closed_loop, traj, process, daemon, store, wall0)
+    result.safe_while_laying_s = watch.safe_while_laying_s
+    result.width_rms_settled_mm = _settled_rms(traj, process, edges)
+    return result
 
 
-def _bead_speed(traj, bead_id: int) -> float:
-    return next(b.speed_mm_s for b in traj.beads if b.id == bead_id)
+@dataclass
+class ValveWatch:
+    """How long the valve held its safe value while the tool was laying a bead."""
+
+    safe_value: float
+    safe_while_laying_s: float = 0.0
 
 
-async def _process(process: ProcessSim, traj, robot, valve, stop: asyncio.Event) -> None:
+async def _process(process: ProcessSim, traj, robot, valve, stop: threading.Event,
+                   watch: ValveWatch) -> None:
     """The deposition, stepped in the trajectory's time from the valve's real setpoint."""
     last = None
     while not stop.is_set():
         tau = robot.program_time(time.monotonic())
         if last is not None and tau > last:
-            process.step_along(traj, tau, tau - last, valve.setpoint)
+            u = valve.setpoint
+            process.step_along(traj, tau, tau - last, u)
+            if abs(u - watch.safe_value) < 1e-9 and traj.bead_at(tau)[0] is not None:
+                watch.safe_while_laying_s += tau - last
         last = tau
         await asyncio.sleep(0.002)
 
 
-async def _inject(scenario: str, camera, valve, robot, t0: float, t1: float,
-                  stop: asyncio.Event) -> None:
-    """The scenario's fault, a little under half way through the job."""
+async def _inject(scenario: str, camera, valve, robot, traj, stop: threading.Event) -> None:
+    """The scenario's fault, a little under half way through the job: half a second into
+    the bead laid then, so a camera stall falls on one bead (a bead's start is a fresh
+    chance to be seen, and would hide the stale measurement)."""
     if scenario not in ("camera-dropout", "modbus-timeout"):
         return
-    while not stop.is_set() and robot.program_time(time.monotonic()) < t0 + 0.45 * (t1 - t0):
+    t0, t1 = float(traj.t[0]), float(traj.t[-1])
+    starts = [float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads))]
+    at = next(t for t in starts if t >= t0 + 0.45 * (t1 - t0)) + 0.5
+    while not stop.is_set() and robot.program_time(time.monotonic()) < at:
         await asyncio.sleep(0.05)
     if stop.is_set():
         return
@@ -263,7 +254,33 @@ async def _inject(scenario: str, camera, valve, robot, t0: float, t1: float,
     log.info("scenario_fault", scenario=scenario)
 
 
-def _score(scenario, closed_loop, traj, process, service, faults, store, wall0) -> CellResult:
+def _settled_rms(traj, process: ProcessSim, edges: tuple[float, ...]) -> float:
+    """Width RMS error over the beads laid while a disturbance acted (all beads if none), a
+    bead width in from each end, leaving out what was laid within RECOVERY_S after each of
+    its edges: what the flow loop holds once it has recovered. The layer above is left out:
+    its beads carry the layer-to-layer height correction over the disturbed spot, which the
+    process lays as extra width as well as height (docs/control.md)."""
+    errs = []
+    span = (edges[0], edges[-1] + RECOVERY_S) if edges else None
+    for bead in traj.beads:
+        rec = process.beads.get(bead.id)
+        if rec is None or len(rec.s) < 2:
+            continue
+        a = rec.arrays()
+        n = min(len(a["s"]), len(a["t"]), len(a["width"]))
+        s, t, w = a["s"][:n], a["t"][:n], a["width"][:n]
+        if span is not None and (t[-1] < span[0] or t[0] > span[1]):
+            continue
+        keep = (s >= bead.width_mm) & (s <= s[-1] - bead.width_mm)
+        for edge in edges:
+            keep &= ~((t >= edge) & (t < edge + RECOVERY_S))
+        errs.append(w[keep] - bead.width_mm)
+    e = np.concatenate(errs) if errs else np.array([])
+    return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
+
+
+def _score(scenario, closed_loop, traj, process, daemon: CellDaemon, store,
+           wall0) -> CellResult:
     errs_w, errs_h = [], []
     for bead in traj.beads:
         rec = process.beads.get(bead.id)
@@ -274,14 +291,15 @@ def _score(scenario, closed_loop, traj, process, service, faults, store, wall0) 
         errs_h.append(rec.height_at(s) - bead.height_mm)
     w = np.concatenate(errs_w) if errs_w else np.array([np.nan])
     h = np.concatenate(errs_h) if errs_h else np.array([np.nan])
-    slices = [r for r in service.results if r["type"] == "slice"]
-    lat = [r["latency_ms"] for r in slices if r.get("latency_ms") is not None]
+    results = daemon.capture.results if daemon.capture is not None else []
+    slices = [r for r in results if r["type"] == "slice"]
+    lat = daemon.feedback.latencies_ms
     return CellResult(
         scenario, closed_loop, slices=len(slices),
-        gaps=sum(r["marks"] for r in service.results if r["type"] == "gap"),
+        gaps=sum(r["marks"] for r in results if r["type"] == "gap"),
         width_rms_error_mm=float(np.sqrt(np.nanmean(w**2))),
         height_rms_error_mm=float(np.sqrt(np.nanmean(h**2))),
         width_max_abs_error_mm=float(np.nanmax(np.abs(w))),
-        faults=dict(faults.counts), latency_p99_ms=float(np.percentile(lat, 99)) if lat
+        faults=dict(daemon.faults.counts), latency_p99_ms=float(np.percentile(lat, 99)) if lat
         else math.nan, wall_s=time.monotonic() - wall0, run_db=str(store.path),
         run_id=store.run_id)

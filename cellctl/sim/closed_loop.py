@@ -24,12 +24,17 @@ from cellctl.capture.pipeline import CapturePipeline
 from cellctl.capture.scheduler import FrameVerdict
 from cellctl.capture.track import BeadInfo  # noqa: F401  (re-exported for callers)
 from cellctl.config.schema import Settings
-from cellctl.control.flow import ControllerParams, FlowController
+from cellctl.control.flow import FlowController
 from cellctl.control.geometry import GeometryCorrection
 from cellctl.control.loop import PoseSpeed
+from cellctl.control.slices import (  # noqa: F401  (re-exported for callers)
+    controller_params,
+    nozzle_ahead,
+    usable_for_control,
+)
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import MotionEvent, Trajectory
-from cellctl.link.pose_buffer import PoseBuffer, PoseSample
+from cellctl.link.pose_buffer import PoseSample
 from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, LayerStart, Message
 from cellctl.link.server import pose_state
 from cellctl.sim.capture_sim import camera_info_for
@@ -53,12 +58,6 @@ class LoopResult:
     scene: TrajectoryScene | None = None
 
 
-def controller_params(settings: Settings) -> ControllerParams:
-    a = settings.actuator
-    return ControllerParams(a.min, a.max, a.safe_value, lag_s=a.lag_s,
-                            dead_time_s=a.dead_time_s)
-
-
 def _message(ev: MotionEvent, robot_t: float, number: int) -> Message | None:
     t_s, t_us = int(robot_t), int(round((robot_t - int(robot_t)) * 1e6)) % 1_000_000
     if ev.kind == "bead_start":
@@ -72,33 +71,6 @@ def _message(ev: MotionEvent, robot_t: float, number: int) -> Message | None:
     if ev.kind == "job_end":
         return JobEnd(t_s, t_us, number)
     return None
-
-
-def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> tuple[float, float]:
-    """The nozzle's xy `seconds` ahead, from the last two poses' velocity."""
-    latest = buffer.latest()
-    t, pos = buffer.samples_after_robot(latest.robot_t - 0.02)
-    if len(t) >= 2 and t[-1] > t[0]:
-        v = (pos[-1] - pos[0]) / (t[-1] - t[0])
-        p = pos[-1] + v * seconds
-        return float(p[0]), float(p[1])
-    return float(latest.position[0]), float(latest.position[1])
-
-
-def usable_for_control(record: dict) -> bool:
-    """A slice the controller may learn from: measured, not at a corner, not within one bead
-    width of the bead's start or end (their rounded caps and the end's blob are not
-    cross-sections), not over a step in the layer below (the edge of a low spot: its area is
-    uncertain), and of a plausible width (half to twice the target)."""
-    width = record["target_width_mm"]
-    to_end = record.get("to_end_mm")
-    measured = record.get("width_mm") or 0.0
-    # a segmentation that merged the bead with its neighbours reads two or three widths
-    plausible = 0.5 * width <= measured <= 2.0 * width
-    return (record["type"] == "slice" and record["ok"] and bool(record["area_mm2"])
-            and plausible and record["turn_deg"] < 10.0 and record["s_mm"] >= width
-            and (to_end is None or to_end >= width)
-            and (record.get("base_step_mm") or 0.0) <= 0.3)
 
 
 def target_area(bead: Bead, shape: str = "parabolic") -> float:

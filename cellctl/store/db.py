@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -131,7 +132,9 @@ def _migrate(db: sqlite3.Connection, path: Path) -> None:
 
 
 class RunStore:
-    """One run's writer. Every `add_*` commits before it returns."""
+    """One run's writer. Every `add_*` commits before it returns. Thread-safe: the loop
+    writes slices while a device thread may raise a fault (CAMERA_TIMEOUT), and one
+    connection's transactions must not interleave."""
 
     def __init__(self, path: str | Path, *, cell: str, settings: dict[str, Any],
                  durable: bool = False, note: str | None = None) -> None:
@@ -150,6 +153,7 @@ class RunStore:
                 "(?, 'running', ?, ?, ?, ?)", (now, cell, json.dumps(settings), note,
                                               self.mono_offset_s))
         self.run_id = int(cur.lastrowid)
+        self._lock = threading.Lock()
         self.slices = 0
         self.flow_cmd: float | None = None  # the setpoint in force, stored with each slice
 
@@ -157,13 +161,13 @@ class RunStore:
         row = {c: record.get(c) for c in SLICE_COLUMNS}
         row.update(run_id=self.run_id, idx=record["index"], ok=int(bool(record["ok"])),
                    flow_cmd=record.get("flow_cmd", self.flow_cmd))
-        with self.db:
+        with self._lock, self.db:
             self.db.execute(f"INSERT OR REPLACE INTO slices ({', '.join(SLICE_COLUMNS)}) "
                             f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})", row)
         self.slices += 1
 
     def add_gap(self, record: dict[str, Any]) -> None:
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("INSERT INTO gaps VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (
                 self.run_id, record["bead_id"], record["layer"], record["first_index"],
                 record["last_index"], record["s_from_mm"], record["s_to_mm"], record["reason"]))
@@ -173,37 +177,37 @@ class RunStore:
         (self.add_slice if record["type"] == "slice" else self.add_gap)(record)
 
     def add_event(self, t: float, kind: str, detail: dict[str, Any] | None = None) -> None:
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)",
                             (self.run_id, t, kind, json.dumps(detail or {})))
 
     def add_bead(self, bead_id: int, layer: int, width: float, height: float, flow: float,
                  t_start: float) -> None:
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("INSERT OR REPLACE INTO beads VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
                             (self.run_id, bead_id, layer, width, height, flow, t_start))
 
     def add_correction(self, t: float, cause: str, value: float | None, detail: str) -> None:
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("INSERT INTO corrections VALUES (?, ?, ?, ?, ?)",
                             (self.run_id, t, cause, value, detail))
 
     def add_fault(self, t: float, code: str, severity: str, message: str, detail: str,
                   action: str, repeats: int = 0) -> None:
         """`t` on the monotonic clock, like every other record (Fault.monotonic)."""
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("INSERT INTO faults VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                             (self.run_id, t, code, severity, message, detail, action, repeats))
 
     def set_actuator_latency(self, bead_id: int, idx: int, latency_ms: float) -> None:
         """The latency from the slice's frame to the actuator write it caused, known only
         after the write (the slice itself was committed before)."""
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
                             "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
 
     def finish(self, state: str = "finished") -> None:
-        with self.db:
+        with self._lock, self.db:
             self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
                             (state, time.time(), self.run_id))
         self.db.close()

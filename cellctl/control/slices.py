@@ -1,0 +1,52 @@
+"""What the controller takes from the rest of the cell: which slices it may learn from, its
+parameters from the settings, where the nozzle is heading. Shared by the daemon
+(cellctl/service) and the in-process loop simulation (cellctl/sim/closed_loop.py)."""
+
+from __future__ import annotations
+
+from cellctl.config.schema import Settings
+from cellctl.control.flow import ControllerParams
+from cellctl.link.pose_buffer import PoseBuffer
+
+PARABOLIC_AREA = 2.0 / 3.0  # a parabolic section's area over width x height
+
+
+def controller_params(settings: Settings) -> ControllerParams:
+    a = settings.actuator
+    return ControllerParams(a.min, a.max, a.safe_value, lag_s=a.lag_s,
+                            dead_time_s=a.dead_time_s)
+
+
+def target_section_mm2(width_mm: float, height_mm: float) -> float:
+    """The cross-section a BEAD_START's target width and height ask for (parabolic: what a
+    pneumatic extruder's bead on a flat substrate looks like, docs/control.md)."""
+    return PARABOLIC_AREA * width_mm * height_mm
+
+
+def usable_for_control(record: dict) -> bool:
+    """A slice the controller may learn from: measured, not at a corner, not within one bead
+    width of the bead's start or end (their rounded caps and the end's blob are not
+    cross-sections), not over a step in the layer below (the edge of a low spot: its area is
+    uncertain), and of a plausible width (half to twice the target)."""
+    width = record["target_width_mm"]
+    to_end = record.get("to_end_mm")
+    measured = record.get("width_mm") or 0.0
+    # a segmentation that merged the bead with its neighbours reads two or three widths
+    plausible = 0.5 * width <= measured <= 2.0 * width
+    return (record["type"] == "slice" and record["ok"] and bool(record["area_mm2"])
+            and plausible and record["turn_deg"] < 10.0 and record["s_mm"] >= width
+            and (to_end is None or to_end >= width)
+            and (record.get("base_step_mm") or 0.0) <= 0.3)
+
+
+def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> tuple[float, float] | None:
+    """The nozzle's xy `seconds` ahead, from the last 20 ms of poses (None: no pose yet)."""
+    latest = buffer.latest()
+    if latest is None:
+        return None
+    t, pos = buffer.samples_after_robot(latest.robot_t - 0.02)
+    if len(t) >= 2 and t[-1] > t[0]:
+        v = (pos[-1] - pos[0]) / (t[-1] - t[0])
+        p = pos[-1] + v * seconds
+        return float(p[0]), float(p[1])
+    return float(latest.position[0]), float(latest.position[1])

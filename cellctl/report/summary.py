@@ -1,0 +1,73 @@
+"""The numbers on the report page: counts, and per layer how far the bead was from target.
+
+Why from the slices and not the run's own summary: the page must agree with the rows an
+engineer can export (`cellctl export`), so every number here is recomputed from them: every
+measured slice (ok, with a width or height) of a bead with a target counts, bead starts
+included.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl.report.data import RunData
+
+
+@dataclass(frozen=True)
+class LayerSummary:
+    layer: int
+    beads: int
+    slices: int
+    ok: int
+    gaps: int
+    width_rms_mm: float  # NaN when nothing was measured against a target
+    width_max_abs_mm: float
+    height_rms_mm: float
+    height_max_abs_mm: float
+
+
+def rms(values: np.ndarray) -> float:
+    """Root mean square over the finite values; NaN if there are none."""
+    v = values[np.isfinite(values)]
+    return float(np.sqrt(np.mean(v * v))) if v.size else float("nan")
+
+
+def max_abs(values: np.ndarray) -> float:
+    v = values[np.isfinite(values)]
+    return float(np.max(np.abs(v))) if v.size else float("nan")
+
+
+def layer_summaries(data: RunData) -> list[LayerSummary]:
+    out = []
+    for layer in data.layers:
+        s = data.slices.where(data.slices["layer"] == layer)
+        ok = s.ok
+        we, he = s.width_error[ok], s.height_error[ok]
+        out.append(LayerSummary(
+            layer=layer, beads=len(data.bead_ids(layer)), slices=len(s), ok=int(ok.sum()),
+            gaps=sum(1 for g in data.gaps if g["layer"] == layer),
+            width_rms_mm=rms(we), width_max_abs_mm=max_abs(we),
+            height_rms_mm=rms(he), height_max_abs_mm=max_abs(he)))
+    return out
+
+
+def fault_counts(data: RunData) -> dict[str, tuple[int, int]]:
+    """Per code: the faults logged and the identical repeats folded into them (a repeat
+    within the fault log's window is counted on the next row, not stored as its own).
+    Codes in order of first appearance."""
+    counts: dict[str, tuple[int, int]] = {}
+    for f in data.faults:
+        logged, folded = counts.get(f["code"], (0, 0))
+        counts[f["code"]] = (logged + 1, folded + int(f["repeats"] or 0))
+    return counts
+
+
+def fill_counts(data: RunData, bead_id: int) -> dict[str, int]:
+    """A bead's slices by fill state; a failed slice counts as 'failed'."""
+    s = data.slices.where(data.slices["bead_id"] == bead_id)
+    counts = Counter("failed" if not ok else (fill or "unknown")
+                     for ok, fill in zip(s.ok, s["fill"], strict=True))
+    return dict(counts)

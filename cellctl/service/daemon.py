@@ -1,0 +1,329 @@
+"""The cell daemon: robot link, camera and capture, profiler, flow control and actuator in one
+asyncio loop, with the run store and the fault log (ARCHITECTURE.md, "Data flow").
+
+`cellctl run` builds it from config (devices from the factory); `cellctl simulate` builds the
+same daemon on fake devices that speak the real protocols. What differs between them is only
+which devices are passed in.
+
+Start-up checks every device in turn and stops at the first that fails, with a fault that
+names it and what to do (`StartupError`); the actuator, if it came up, is left at its safe
+value. READY=1 goes to systemd only once everything is up. The watchdog is fed by the control
+loop's steps while the actuator takes its writes (a stuck loop, or a valve that stopped
+answering for longer than `WatchdogSec`, gets the daemon restarted; the device's own
+watchdog holds the safe output meanwhile). Without a camera (link only) the link's
+supervisor feeds it.
+
+Shutdown: the safe value first, then the store flushed (pending fault repeats, the run
+marked finished), then the camera, the link and the actuator closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from cellctl.capture.service import CaptureService
+from cellctl.config.schema import Settings
+from cellctl.control.flow import FlowController
+from cellctl.control.loop import ControlLoop, PoseSpeed
+from cellctl.control.slices import controller_params
+from cellctl.faults import Fault, FaultLog
+from cellctl.link.codec import Frame
+from cellctl.link.protocol import Message
+from cellctl.link.server import RobotLink, pose_state
+from cellctl.log import get_logger
+from cellctl.service.feedback import BeadSpeed, Feedback
+from cellctl.store import RunStore
+from devices.actuator import ActuatorError, FlowActuator
+from devices.camera import CameraError, DepthCamera
+
+log = get_logger("cellctl.daemon")
+
+START_TIMEOUT_S = 10.0  # a device that takes longer to come up is reported as failed
+
+
+class StartupError(Exception):
+    """A device did not come up: the fault code, which device, what failed and what to do."""
+
+    def __init__(self, code: str, device: str, detail: str) -> None:
+        super().__init__(f"{device}: {detail}")
+        self.code = code
+        self.device = device
+
+
+class CellDaemon:
+    """One cell's daemon. `await start()`, then `await run(stop)` until the stop event, then
+    `await shutdown()`; or all three with `serve(stop)`."""
+
+    def __init__(self, settings: Settings, *, camera: DepthCamera | None,
+                 actuator: FlowActuator | None, store: RunStore | None,
+                 faults: FaultLog | None = None, notifier: Any | None = None,
+                 bead_speed: BeadSpeed | None = None, robot_port: int | None = None,
+                 control_socket: str | Path | None = None, record_to: str | None = None,
+                 record_all_frames: bool = False, keep_results: bool = False,
+                 on_event: Callable[[Message], None] | None = None,
+                 on_frame: Callable[[float, Frame], None] | None = None) -> None:
+        self.settings = settings
+        self.faults = faults or FaultLog()
+        self.store = store
+        self.notifier = notifier
+        self.actuator = actuator
+        self.control_socket_path = control_socket
+        self._extra_event = on_event
+        self.clock, self.buffer = pose_state(settings.robot)
+        self.feedback = Feedback(settings, self.clock, self.buffer, store, bead_speed=bead_speed)
+        robot_cfg = settings.robot if robot_port is None else settings.robot.model_copy(
+            update={"listen_port": robot_port})
+        self.capture: CaptureService | None = None
+        if camera is not None:
+            self.capture = CaptureService(settings, self.buffer, camera, self.faults,
+                                          sink=self.feedback.on_record, store=store,
+                                          record_to=record_to,
+                                          record_all_frames=record_all_frames,
+                                          keep_results=keep_results)
+        self.link = RobotLink(robot_cfg, self.faults, buffer=self.buffer, clock=self.clock,
+                              on_event=self._on_event, on_frame=on_frame,
+                              on_pose=self.capture.on_pose if self.capture else None,
+                              on_session=self.capture.on_session if self.capture else None)
+        self.control: ControlLoop | None = None
+        if self.capture is not None and actuator is not None:
+            self.control = self._control_loop(actuator)
+            self.capture.after_frame = self.feedback.after_frame
+        self._socket: Any | None = None
+        self._started_t = time.monotonic()
+        self._last_ping = -1e9
+        self._last_flush = 0.0
+        self._fps_mark: tuple[float, int] = (self._started_t, 0)
+        self._fps = 0.0
+        self._started: list[str] = []  # what start() brought up, for an orderly shutdown
+        self._shut = False
+        if store is not None:
+            self.faults.subscribe(self._store_fault)
+
+    def _control_loop(self, actuator: FlowActuator) -> ControlLoop:
+        c = self.settings.control
+        pose_speed = PoseSpeed(self.buffer)
+
+        def speed() -> tuple[float, float] | None:
+            return pose_speed() if self.clock.ready else None
+
+        loop = ControlLoop(FlowController(controller_params(self.settings)), actuator,
+                           self.faults, speed, rate_hz=c.rate_hz,
+                           spacing_mm=self.settings.capture.spacing_mm,
+                           stale_slices=c.stale_slices, link_up=lambda: self.link.connected)
+        self.feedback.attach(loop)
+        step_done = loop.after_step
+
+        def after_step(t_done: float, wrote: bool) -> None:
+            if step_done is not None:
+                step_done(t_done, wrote)
+            if loop.safe_reason != "actuator":  # healthy: the loop runs, the valve answers
+                self._feed_watchdog(t_done)
+            self._flush_faults(t_done)
+
+        loop.after_step = after_step
+        return loop
+
+    # --- wiring ----------------------------------------------------------------------------------
+
+    def _on_event(self, msg: Message) -> None:
+        if self.capture is not None:
+            self.capture.on_robot_event(msg)
+        self.feedback.on_event(msg)
+        if self._extra_event is not None:
+            self._extra_event(msg)
+
+    def _store_fault(self, f: Fault) -> None:
+        assert self.store is not None
+        self.store.add_fault(f.monotonic, f.code, f.severity, f.message, f.detail, f.action,
+                             f.repeats)
+
+    def _flush_faults(self, now: float) -> None:
+        """Once a second: the counts of faults folded as repeats reach the journal and the
+        store when their window ends, not only at shutdown."""
+        if now - self._last_flush >= 1.0:
+            self._last_flush = now
+            self.faults.flush(due_only=True)
+
+    def _feed_watchdog(self, now: float) -> None:
+        n = self.notifier
+        interval = getattr(n, "watchdog_interval_s", None) if n is not None else None
+        if interval and now - self._last_ping >= interval / 2:
+            self._last_ping = now
+            n.watchdog()
+
+    # --- lifecycle -------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Bring every device up, in the order the cell needs them; raise StartupError at the
+        first that fails (what did come up is shut down again, the actuator left safe)."""
+        try:
+            await self._start()
+        except StartupError as exc:
+            action = "the daemon stops (systemd starts it again after RestartSec)"
+            self.faults.raise_fault(exc.code, str(exc), action)
+            await self.shutdown()
+            raise
+
+    async def _start(self) -> None:
+        r = self.settings.robot
+        try:
+            await self.link.start()
+            self._started.append("link")
+        except OSError as exc:
+            raise StartupError("LINK_LISTEN_FAILED", f"robot link {r.listen_host}:"
+                               f"{r.listen_port}", f"cannot listen ({exc}); is another daemon "
+                               f"listening there? set robot.listen_port") from None
+        if self.actuator is not None and self.control is not None:
+            a = self.actuator
+            try:
+                await asyncio.wait_for(a.connect(), START_TIMEOUT_S)
+                self._started.append("actuator")
+                await asyncio.wait_for(a.go_safe(), START_TIMEOUT_S)
+            except (ActuatorError, OSError, TimeoutError) as exc:
+                detail = str(exc) if isinstance(exc, ActuatorError) else (
+                    f"{a.info.address}: {type(exc).__name__} {exc}".strip())
+                raise StartupError("ACTUATOR_UNAVAILABLE", "flow actuator", detail) from None
+        if self.capture is not None:
+            try:
+                await asyncio.wait_for(self.capture.start(), START_TIMEOUT_S)
+                self._started.append("camera")
+            except (CameraError, TimeoutError) as exc:
+                raise StartupError("CAMERA_UNAVAILABLE", "depth camera",
+                                   str(exc) or "did not start in time") from None
+        if self.control_socket_path is not None:
+            from cellctl.service.control_socket import ControlSocket, ControlSocketError
+
+            self._socket = ControlSocket(self.control_socket_path, self.status)
+            try:
+                await self._socket.start()
+            except ControlSocketError as exc:
+                self._socket = None
+                raise StartupError("CONTROL_SOCKET_FAILED", "control socket", str(exc)) from None
+            except OSError as exc:
+                self._socket = None
+                raise StartupError("CONTROL_SOCKET_FAILED",
+                                   f"control socket {self.control_socket_path}",
+                                   f"{exc}; set service.control_socket to a path the daemon's "
+                                   f"user may create") from None
+        if self.notifier is not None:
+            self.notifier.ready(self._status_line())
+        log.info("daemon_started", cell=self.settings.cell.name, port=self.link.port,
+                 measuring=self.capture is not None, controlling=self.control is not None,
+                 closed_loop=self.settings.control.enabled,
+                 run_id=self.store.run_id if self.store else None)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Measure and control until `stop` is set (or the camera fails for good, which
+        leaves the link served and the flow safe)."""
+        tasks = []
+        if self.capture is not None:
+            tasks.append(asyncio.create_task(self.capture.run(stop), name="capture"))
+        if self.control is not None:
+            tasks.append(asyncio.create_task(self.control.run(stop), name="control"))
+        else:
+            tasks.append(asyncio.create_task(self._supervise(stop), name="supervisor"))
+        try:
+            await stop.wait()
+        finally:
+            stop.set()
+            for task in tasks:  # the control loop writes the safe value as it ends
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+
+    async def _supervise(self, stop: asyncio.Event) -> None:
+        """Without a control loop: the watchdog is fed while the robot link serves."""
+        while not stop.is_set():
+            if self.link.serving:
+                self._feed_watchdog(time.monotonic())
+            self._flush_faults(time.monotonic())
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), 0.5)
+
+    async def shutdown(self) -> None:
+        """The safe value, then the store, then the devices. Safe to call twice."""
+        if self._shut:
+            return
+        self._shut = True
+        if self.notifier is not None:
+            self.notifier.stopping()
+        if self.control is not None and "actuator" in self._started:
+            await self.feedback.settle()
+            await self.control.go_safe("stop")
+            self.feedback.after_step(time.monotonic(), True)  # the last corrections
+        if self.store is not None:
+            self.faults.flush()  # folded repeats reach the store too
+        if self._socket is not None:
+            await self._socket.close()
+        if self.capture is not None:
+            await self.capture.close()
+        if "link" in self._started:
+            await self.link.close()
+        if self.actuator is not None and "actuator" in self._started:
+            with contextlib.suppress(ActuatorError, OSError, TimeoutError):
+                await asyncio.wait_for(self.actuator.close(), 2.0)
+        if self.store is not None:
+            self.store.finish()
+        log.info("daemon_stopped", **self.link.metrics.snapshot())
+
+    async def serve(self, stop: asyncio.Event) -> None:
+        await self.start()
+        try:
+            await self.run(stop)
+        finally:
+            await self.shutdown()
+
+    # --- what `cellctl status` shows -------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        m = self.link.metrics
+        out: dict[str, Any] = {
+            "cell": self.settings.cell.name, "uptime_s": round(now - self._started_t, 1),
+            "run_id": self.store.run_id if self.store else None,
+            "link": {"connected": self.link.connected, "peer": m.peer, "sessions": m.sessions,
+                     "poses": m.poses, "pose_rate_hz": round(m.pose_rate_hz, 1),
+                     "seq_gaps": m.seq_gaps},
+        }
+        if self.capture is not None:
+            snap = self.capture.snapshot()
+            t0, n0 = self._fps_mark
+            if now - t0 >= 1.0:
+                self._fps = (snap["frames_read"] - n0) / (now - t0)
+                self._fps_mark = (now, snap["frames_read"])
+            info = self.capture.camera.info if self.capture.pump is not None else None
+            out["camera"] = {"model": info.model if info else None,
+                             "fps": round(self._fps, 1), **snap}
+        fb = self.feedback
+        if fb.last_slice is not None:
+            s = fb.last_slice
+            out["last_slice"] = {k: s.get(k) for k in (
+                "bead_id", "layer", "s_mm", "width_mm", "height_mm", "area_mm2", "fill",
+                "ok", "reason")} | {"age_s": round(now - s["t"], 2)}
+        out["slices"] = fb.slices
+        out["gap_marks"] = fb.gap_marks
+        p99 = fb.latency_p99_ms()
+        out["latency_p99_ms"] = None if p99 is None else round(p99, 3)
+        if self.control is not None:
+            c, a = self.control, self.control.actuator.info
+            out["flow"] = {"setpoint": c.controller.last_command, "unit": a.unit,
+                           "actuator": a.address, "safe": c.safe_reason is not None,
+                           "safe_reason": c.safe_reason, "laying": c.laying,
+                           "closed_loop": fb.closed_loop,
+                           "gain": round(c.controller.gain, 4),
+                           "area_scale": round(c.controller.area_scale, 4),
+                           **c.counters.__dict__}
+        out["faults"] = self.faults.counts_snapshot()
+        return out
+
+    def _status_line(self) -> str:
+        parts = [f"robot port {self.link.port}"]
+        if self.capture is not None:
+            parts.append(f"camera {self.capture.camera.info.model}")
+        if self.control is not None:
+            parts.append(f"actuator {self.control.actuator.info.address}")
+        return "up: " + ", ".join(parts)

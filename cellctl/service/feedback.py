@@ -1,0 +1,161 @@
+"""Measurements into the flow control, and what it did back into the store.
+
+The daemon's one place that knows how a slice or a robot event moves the controller:
+- BEAD_START gives the controller its target section and the model its gain, the geometry
+  corrections their layer, the store its bead;
+- each slice record gets the setpoint in force (before the store commits it), teaches the
+  geometry corrections, keeps the measurement alive (`seen`), and when it is a clean
+  cross-section (`usable_for_control`) moves the gain estimate and kicks the control loop,
+  so its correction is written at once;
+- after the control step that acted on a slice, the slice's latency from frame arrival to the
+  end of the actuator write is stamped into the store, and the controller's corrections are
+  committed with their causes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cellctl.config.schema import Settings
+from cellctl.control.geometry import GeometryCorrection, GeometryParams
+from cellctl.control.loop import ControlLoop
+from cellctl.control.slices import nozzle_ahead, target_section_mm2, usable_for_control
+from cellctl.link.clock import ClockEstimator
+from cellctl.link.pose_buffer import PoseBuffer
+from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerStart, Message
+from cellctl.store import RunStore
+
+LATENCY_WINDOW = 2048  # the last slices' latencies kept for the status and the summary
+
+BeadSpeed = Callable[[BeadStart], float]
+
+
+class Feedback:
+    """Wire `on_event` into the robot link, `on_record` into the capture service as its sink,
+    and `after_step` into the control loop (the daemon does all three)."""
+
+    def __init__(self, settings: Settings, clock: ClockEstimator, buffer: PoseBuffer,
+                 store: RunStore | None, *, bead_speed: BeadSpeed | None = None,
+                 now: Callable[[], float] = time.monotonic) -> None:
+        self.settings = settings
+        self.clock = clock
+        self.buffer = buffer
+        self.store = store
+        self.now = now
+        self.closed_loop = settings.control.enabled
+        self.bead_speed = bead_speed or (lambda _msg: settings.control.nominal_speed_mm_s)
+        self.geometry = GeometryCorrection(GeometryParams(fill_gain=settings.control.fill_gain))
+        self.loop: ControlLoop | None = None
+        self.last_slice: dict[str, Any] | None = None
+        self.slices = 0
+        self.gap_marks = 0
+        self.layer: int | None = None
+        self.bead_id: int | None = None
+        self._waiting: list[tuple[int, int, float]] = []  # (bead, index, frame arrival)
+        self.latencies_ms: list[float] = []  # the last LATENCY_WINDOW slices' to the write
+        self._step_task: asyncio.Task | None = None
+
+    def attach(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        loop.after_step = self.after_step
+        if self.settings.control.layer_to_layer:
+            loop.area_scale_fn = self.area_scale
+
+    # --- robot events ------------------------------------------------------------------------
+
+    def on_event(self, msg: Message) -> None:
+        now = self.now()
+        if isinstance(msg, BeadStart):
+            self.bead_id, self.layer = msg.bead_id, msg.layer
+            if self.loop is not None:
+                self.loop.bead_start(target_section_mm2(msg.target_width, msg.target_height),
+                                     msg.nominal_flow, self.bead_speed(msg))
+            self.geometry.start_bead(msg.layer, msg.target_height)
+            if self.store is not None:
+                self.store.add_bead(msg.bead_id, msg.layer, msg.target_width,
+                                    msg.target_height, msg.nominal_flow, now)
+        elif isinstance(msg, BeadEnd):
+            self.bead_id = None
+            if self.loop is not None:
+                self.loop.bead_end()
+        if self.store is not None and isinstance(msg, BeadStart | BeadEnd | LayerStart
+                                                 | JobStart | JobEnd):
+            fields = {s.name: getattr(msg, s.name) for s in msg.FIELDS}
+            self.store.add_event(now, msg.NAME, fields)
+
+    # --- slices ------------------------------------------------------------------------------
+
+    def on_record(self, record: dict[str, Any]) -> None:
+        """The capture service's sink: called before the record is stored."""
+        if record["type"] != "slice":
+            self.gap_marks += record.get("marks", 0)
+            return
+        self.slices += 1
+        self.last_slice = record
+        loop = self.loop
+        record["flow_cmd"] = loop.controller.last_command if loop is not None else None
+        if record["turn_deg"] < 10.0:
+            self.geometry.on_slice(record)
+        if loop is None:
+            return
+        if record["ok"]:
+            loop.seen()
+        if self.closed_loop and usable_for_control(record):
+            loop.slice(self.clock.to_pc(record["laid_robot_t"]), record["speed_laid_mm_s"],
+                       record["area_mm2"], self.settings.profiler.slice_mm)
+            arrival = record["t_arrival"]
+            self._waiting.append((record["bead_id"], record["index"], arrival))
+
+    async def after_frame(self) -> None:
+        """The capture path, after a frame's slices: a slice moved the estimate, so the
+        control loop steps now, and its correction goes out before the next frame is taken
+        rather than at the next tick. In a task of its own: the capture path never waits on
+        a device (a valve that stops answering holds the step for its write timeout), and
+        while one such step is still writing, the next slice waits for the tick."""
+        if self._waiting and self.loop is not None and (
+                self._step_task is None or self._step_task.done()):
+            self._step_task = asyncio.create_task(self.loop.step(), name="control-step")
+
+    async def settle(self) -> None:
+        """Wait for a step the capture path started (at shutdown)."""
+        if self._step_task is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._step_task
+
+    def area_scale(self) -> float:
+        """The geometry corrections' factor where the material commanded now will land: a
+        dead time and the led lag ahead of the nozzle."""
+        loop = self.loop
+        assert loop is not None
+        p = loop.controller.params
+        at = nozzle_ahead(self.buffer, p.dead_time_s + p.lag_s / p.advance)
+        return 1.0 if at is None else self.geometry.scale_at(*at)
+
+    # --- after the control step ----------------------------------------------------------------
+
+    def after_step(self, t_done: float, wrote: bool) -> None:
+        """The step that followed a slice wrote its correction (or found none to write):
+        stamp those slices with their latency; commit the controller's new corrections."""
+        if self._waiting:
+            for bead_id, index, arrival in self._waiting:
+                latency = (t_done - arrival) * 1e3
+                self.latencies_ms.append(latency)
+                if self.store is not None:
+                    self.store.set_actuator_latency(bead_id, index, round(latency, 3))
+            self._waiting.clear()
+            del self.latencies_ms[:-LATENCY_WINDOW]
+        loop = self.loop
+        if loop is not None and loop.controller.corrections:
+            if self.store is not None:
+                for c in loop.controller.corrections:
+                    self.store.add_correction(c.t, c.cause, c.gain_estimate, c.detail)
+            loop.controller.corrections.clear()  # the store has them: a daemon runs for days
+
+    def latency_p99_ms(self) -> float | None:
+        return float(np.percentile(self.latencies_ms, 99)) if self.latencies_ms else None

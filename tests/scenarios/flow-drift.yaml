@@ -1,0 +1,8 @@
+# The process gain falls 30 % over the job: open loop the width is 0.55 mm RMS off.
+scenario: flow-drift
+expect:
+  marks: 210
+  min_slices: 200
+  width_rms_max_mm: 0.25     # closed loop 0.04-0.05 here; the bound leaves room for a loaded machine
+  faults_absent: [ACTUATOR_FAILED, CONTROL_STALE]
+  corrections: [slice]       # the gain estimate moved, and every move is in the store
