@@ -32,7 +32,8 @@ from cellctl.store import runs
 
 FILES = sorted((Path(__file__).parent / "scenarios").glob("*.yaml"))
 KNOWN = {"marks", "min_slices", "min_gap_marks", "width_rms_max_mm", "width_rms_min_mm",
-         "height_rms_max_mm", "width_rms_settled_max_mm", "faults", "faults_absent", "corrections", "corrections_absent",
+         "height_rms_max_mm", "width_rms_settled_max_mm", "faults", "faults_absent",
+         "corrections", "corrections_absent",
          "safe_while_laying_min_s", "safe_while_laying_max_s", "fill_under_beads_min"}
 
 
