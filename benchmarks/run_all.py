@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import actuator_write  # noqa: E402
 import capture_positions  # noqa: E402
 import clock_offset  # noqa: E402
+import daemon_latency  # noqa: E402
 import fake_camera_render  # noqa: E402
 import fill_control  # noqa: E402
 import fill_pairs  # noqa: E402
@@ -27,9 +28,9 @@ def main() -> int:
     status = 0
     for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
                    robot_link, capture_positions, fake_camera_render, actuator_write,
-                   flow_control, layer_height, fill_control):
+                   flow_control, layer_height, fill_control, daemon_latency):
         start = time.perf_counter()
-        status |= module.main()
+        status |= module.main([]) if module is daemon_latency else module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")
     return status
 

@@ -115,6 +115,8 @@ control:
   nominal_speed_mm_s: 25.0    # the tool speed the program's nominal_flow is meant for
   rate_hz: 100.0              # controller ticks per second (a usable slice ticks it at once)
   stale_slices: 8             # no usable slice for this many marks while laying: safe value
+  stale_min_s: 1.0            # ... but never sooner than this
+  slew_per_s: 50.0            # largest setpoint change per second (actuator units)
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
   fill_gain: 0.0              # fill-ratio correction beside the neighbour (0: off, see docs/control.md)
 

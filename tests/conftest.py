@@ -12,6 +12,14 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+# The leak checker (tests/leaks.py): pytest finds its hooks and autouse fixture here by name.
+from leaks import (  # noqa: F401
+    _leak_check,
+    pytest_configure,
+    pytest_fixture_setup,
+    pytest_runtest_makereport,
+)
+
 from cellctl.sim.beads import Bead, Sampling, Surface, sample
 
 # CI runs the same examples every time (a red CI must be reproducible); a developer's run

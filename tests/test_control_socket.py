@@ -117,7 +117,7 @@ async def test_a_client_that_does_not_read_does_not_stall_the_others(sock_path: 
         await stuck.drain()
         (answer,) = await asyncio.wait_for(roundtrip(sock_path, b'{"cmd": "status"}\n'), 2.0)
         assert answer["ok"] is True
-        await asyncio.sleep(0.5)  # past the write timeout: the stuck client is dropped
+        await asyncio.sleep(1.0)  # past the write timeout and the close wait: dropped
         assert not cs._clients
         stuck.close()
 

@@ -10,6 +10,7 @@ import json
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -223,3 +224,27 @@ def test_cellctl_run_is_ready_answers_status_and_stops_on_sigterm(tmp_path, noti
     gone = subprocess.run([sys.executable, "-m", "cellctl", "status", "--socket", control],
                           capture_output=True, text=True, timeout=30)
     assert gone.returncode == 3 and "no cellctl daemon" in gone.stderr
+
+
+def test_a_killed_daemon_leaves_a_sound_store_and_the_next_marks_its_run_interrupted(
+        tmp_path, notify_socket):
+    db = tmp_path / "runs.sqlite"
+    args = [sys.executable, "-m", "cellctl", "run", "--set", "robot.listen_port=0", "--set",
+            f"store.path={db}", "--set", f"service.control_socket={tmp_path / 'c.sock'}"]
+    env = {**os.environ, "NOTIFY_SOCKET": notify_socket.path}
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30
+    while not any(m.startswith("READY=1") for _, m in notify_socket.messages):
+        notify_socket.drain()
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    proc.kill()  # SIGKILL: no shutdown at all
+    proc.wait(timeout=10)
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con.close()
+    again = subprocess.run([*args, "--for-s", "0.5"], env={**os.environ}, capture_output=True,
+                           text=True, timeout=60)
+    assert again.returncode == 0, again.stderr
+    states = {r["id"]: r["state"] for r in runs(db)}
+    assert states == {1: "interrupted", 2: "finished"}

@@ -29,12 +29,14 @@ async def test_a_fast_camera_thread_never_builds_a_queue() -> None:
             slot.offer_threadsafe(i)
         slot.close_threadsafe("camera stopped")
 
-    threading.Thread(target=camera).start()
+    producer = threading.Thread(target=camera)
+    producer.start()
     got: list[int] = []
     with pytest.raises(SlotClosed, match="camera stopped"):
         while True:
             got.append(await slot.get())
             await asyncio.sleep(0.001)  # a slow consumer
+    producer.join(1.0)  # the closing call may still be returning: don't leave it running
     assert got == sorted(got) and len(set(got)) == len(got)  # in order, never twice
     assert slot.offered == n and slot.taken == len(got) and slot.dropped == n - len(got)
     assert got[-1] == n - 1  # the last frame is not lost when the consumer catches up
@@ -45,9 +47,11 @@ async def test_close_wakes_a_waiting_consumer() -> None:
     waiter = asyncio.create_task(slot.get())
     await asyncio.sleep(0.01)
     assert not waiter.done()
-    threading.Thread(target=slot.close_threadsafe, args=("USB link lost",)).start()
+    closer = threading.Thread(target=slot.close_threadsafe, args=("USB link lost",))
+    closer.start()
     with pytest.raises(SlotClosed, match="USB link lost"):
         await asyncio.wait_for(waiter, 1.0)
+    closer.join(1.0)  # it may still be returning from call_soon_threadsafe
 
 
 async def test_an_item_offered_before_close_is_still_delivered() -> None:

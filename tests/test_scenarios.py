@@ -62,10 +62,26 @@ def test_scenario(path: Path, tmp_path: Path) -> None:
     _check(spec["expect"], result, db)
 
 
+def _unaccounted(db: Path) -> dict[int, list[int]]:
+    """Per bead, the mark indices neither a slice nor a gap holds (for the failure message)."""
+    con = sqlite3.connect(db)
+    try:
+        seen: dict[int, set[int]] = {}
+        for bead, idx in con.execute("SELECT bead_id, idx FROM slices"):
+            seen.setdefault(bead, set()).add(idx)
+        for bead, first, last in con.execute("SELECT bead_id, first_idx, last_idx FROM gaps"):
+            seen.setdefault(bead, set()).update(range(first, last + 1))
+        top = max((max(v) for v in seen.values() if v), default=0)
+        return {b: sorted(set(range(top + 1)) - v) for b, v in sorted(seen.items())
+                if set(range(top + 1)) - v}
+    finally:
+        con.close()
+
+
 def _check(expect: dict, r: CellResult, db: Path) -> None:
     summary = r.summary()
     if "marks" in expect:
-        assert r.slices + r.gaps == expect["marks"], summary
+        assert r.slices + r.gaps == expect["marks"], (_unaccounted(db), summary)
     assert r.slices >= expect.get("min_slices", 1), summary
     assert r.gaps >= expect.get("min_gap_marks", 0), summary
     if "width_rms_max_mm" in expect:

@@ -31,6 +31,10 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
                    help="put the run database and the report there (default: the database at "
                    "store.path, the report beside it)")
     p.add_argument("--no-report", action="store_true", help="skip the report (PNG + HTML)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="K",
+                   help="run the job K times faster than real time (0.25..4; default 1). The "
+                   "daemon sees a cell K times quicker; at 2 the bead starts are rougher "
+                   "(docs/service.md, 'The simulated cell')")
     p.add_argument("--json", action="store_true", help="end with one JSON summary object")
     p.set_defaults(handler=run)
 
@@ -57,8 +61,11 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             print(f"\r  {args.scenario} [{bar:40}] {100 * fraction:3.0f} %", end="",
                   file=sys.stderr, flush=True)
 
+    if not 0.25 <= args.time_scale <= 4.0:
+        print(f"cellctl: --time-scale {args.time_scale:g}: allowed 0.25..4", file=sys.stderr)
+        return 2
     result = asyncio.run(simulate(settings, args.scenario, closed_loop=not args.open_loop,
-                                  db_path=db, progress=progress))
+                                  db_path=db, progress=progress, time_scale=args.time_scale))
     if sys.stderr.isatty() and not args.json:
         print(file=sys.stderr)
     if not args.no_report and result.run_id is not None:

@@ -280,6 +280,11 @@ class ControlSection(_Section):
                            "(a usable slice also ticks it at once)")
     stale_slices: int = Field(8, ge=2, le=1000, description="no usable slice for this many "
                               "marks of travel while laying: CONTROL_STALE, the safe value")
+    stale_min_s: float = Field(1.0, gt=0.0, le=60.0, description="never stale sooner than "
+                               "this, however slow the tool")
+    slew_per_s: float = Field(50.0, gt=0.0, description="the largest setpoint change per "
+                              "second, in the actuator's unit: what the valve is asked to "
+                              "follow")
     layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
                                  "spot in layer n raises the flow over it in layer n+1")
     fill_gain: float = Field(0.0, ge=0.0, le=1.0, description="share of a fill-ratio error "

@@ -14,7 +14,7 @@ PARABOLIC_AREA = 2.0 / 3.0  # a parabolic section's area over width x height
 def controller_params(settings: Settings) -> ControllerParams:
     a = settings.actuator
     return ControllerParams(a.min, a.max, a.safe_value, lag_s=a.lag_s,
-                            dead_time_s=a.dead_time_s)
+                            dead_time_s=a.dead_time_s, slew_per_s=settings.control.slew_per_s)
 
 
 def target_section_mm2(width_mm: float, height_mm: float) -> float:

@@ -116,10 +116,10 @@ class ControlSocket:
         except (TimeoutError, ConnectionError, asyncio.IncompleteReadError):
             pass  # the client left, stopped reading, or idled out: drop it
         finally:
-            self._clients.discard(task)
             writer.close()
             with contextlib.suppress(OSError, TimeoutError):
                 await asyncio.wait_for(writer.wait_closed(), self.write_timeout_s)
+            self._clients.discard(task)  # only now: close() waits for this task to end
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         while True:

@@ -114,7 +114,8 @@ class CellDaemon:
         loop = ControlLoop(FlowController(controller_params(self.settings)), actuator,
                            self.faults, speed, rate_hz=c.rate_hz,
                            spacing_mm=self.settings.capture.spacing_mm,
-                           stale_slices=c.stale_slices, link_up=lambda: self.link.connected)
+                           stale_slices=c.stale_slices, min_stale_s=c.stale_min_s,
+                           link_up=lambda: self.link.connected)
         self.feedback.attach(loop)
         step_done = loop.after_step
 

@@ -113,9 +113,31 @@ class CellResult:
                 "width_rms_settled_mm": r(self.width_rms_settled_mm)}
 
 
+def scaled_for(settings: Settings, time_scale: float) -> Settings:
+    """The daemon's settings for a cell run `time_scale` times faster than real time.
+
+    The robot plays the job that much faster (the fake IRC5's positions follow the scaled
+    program clock, its stamps the real one) and the process lays it in program time, so from
+    the daemon's side this is a cell whose tool, valve and hose are all that much quicker:
+    the valve's lag and transport delay, the slew it may ask of the valve, the shortest stale
+    time and the control rate (the model-following lead needs ticks well inside the valve's
+    lag: at 2x with 100 Hz it overshoots every bead start) scale with it. The daemon itself runs unchanged, on the wall clock."""
+    if time_scale == 1.0:
+        return settings
+    a, c = settings.actuator, settings.control
+    return settings.model_copy(update={
+        "actuator": a.model_copy(update={"lag_s": a.lag_s / time_scale,
+                                         "dead_time_s": a.dead_time_s / time_scale}),
+        "control": c.model_copy(update={"slew_per_s": c.slew_per_s * time_scale,
+                                        "stale_min_s": c.stale_min_s / time_scale,
+                                        "rate_hz": c.rate_hz * time_scale})})
+
+
 async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
-                   db_path: str | Path | None = None, progress=None) -> CellResult:
-    """Run one scenario through the simulated cell; returns the summary's numbers."""
+                   db_path: str | Path | None = None, progress=None,
+                   time_scale: float = 1.0) -> CellResult:
+    """Run one scenario through the simulated cell; returns the summary's numbers.
+    `time_scale` > 1 runs it faster than real time (`scaled_for`)."""
     from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
     from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
     from devices.fake_valve import FakeValve
@@ -152,6 +174,9 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     elif scenario == "clog":
         t_clog = t0 + (t1 - t0) / 3
         disturbances, edges = (clog(0.5, t_clog, CLOG_S),), (t_clog, t_clog + CLOG_S)
+    if not 0.25 <= time_scale <= 4.0:
+        raise ValueError(f"time_scale {time_scale:g} is outside 0.25..4 (at more than 4x the "
+                         f"camera sees too few frames per mark)")
     process = ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
                          aspect=b0.width_mm / b0.height_mm, disturbances=disturbances,
                          max_area_mm2=2.0 * target_area(b0))
@@ -164,8 +189,9 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     robot: FakeIRC5 | None = None
     camera = FakeDepthCamera(settings.camera, scene,
                              lambda now: robot.program_time(now) if robot else t0)
-    speeds = {b.id: b.speed_mm_s for b in traj.beads}
-    daemon = CellDaemon(settings, camera=camera, actuator=actuator, store=store,
+    speeds = {b.id: b.speed_mm_s * time_scale for b in traj.beads}  # as the daemon sees them
+    daemon = CellDaemon(scaled_for(settings, time_scale), camera=camera, actuator=actuator,
+                        store=store,
                         faults=FaultLog(), robot_port=0, keep_results=True,
                         bead_speed=lambda msg: speeds[msg.bead_id])
     try:
@@ -175,14 +201,17 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
         peers.close()
         raise
     robot_faults = ("drop",) if scenario == "robot-disconnect" else ()
+    fault_at = (_fault_time(traj) - t0) / (t1 - t0)
     robot = FakeIRC5(traj, FakeRobotConfig(host="127.0.0.1", port=daemon.link.port,
-                                           faults=robot_faults, fault_at=0.45))
+                                           faults=robot_faults, fault_at=fault_at,
+                                           time_scale=time_scale))
     stop = asyncio.Event()
     peers_stop = threading.Event()
     robot_run = asyncio.wrap_future(peers.submit(robot.run()))
     watch = ValveWatch(settings.actuator.safe_value)
     peer_tasks = [peers.submit(_process(process, traj, robot, valve, peers_stop, watch)),
-                  peers.submit(_inject(scenario, camera, valve, robot, traj, peers_stop))]
+                  peers.submit(_inject(scenario, camera, valve, robot, traj, peers_stop,
+                                       time_scale))]
     daemon_run = asyncio.create_task(daemon.run(stop), name="daemon")
     try:
         while not robot_run.done():
@@ -234,21 +263,28 @@ async def _process(process: ProcessSim, traj, robot, valve, stop: threading.Even
         await asyncio.sleep(0.002)
 
 
-async def _inject(scenario: str, camera, valve, robot, traj, stop: threading.Event) -> None:
-    """The scenario's fault, a little under half way through the job: half a second into
-    the bead laid then, so a camera stall falls on one bead (a bead's start is a fresh
-    chance to be seen, and would hide the stale measurement)."""
-    if scenario not in ("camera-dropout", "modbus-timeout"):
-        return
+def _fault_time(traj) -> float:
+    """When a scenario's fault strikes, in the job's time: a little under half way through,
+    half a second into the bead laid then. A fault must fall on a bead: a camera stall
+    across a bead's start would be hidden by it (a new bead is a fresh chance to be seen), a
+    link lost during travel costs no flow."""
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
     starts = [float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads))]
-    at = next(t for t in starts if t >= t0 + 0.45 * (t1 - t0)) + 0.5
+    return next(t for t in starts if t >= t0 + 0.45 * (t1 - t0)) + 0.5
+
+
+async def _inject(scenario: str, camera, valve, robot, traj, stop: threading.Event,
+                  time_scale: float) -> None:
+    """The camera's or the valve's fault, at `_fault_time`."""
+    if scenario not in ("camera-dropout", "modbus-timeout"):
+        return
+    at = _fault_time(traj)
     while not stop.is_set() and robot.program_time(time.monotonic()) < at:
         await asyncio.sleep(0.05)
     if stop.is_set():
         return
     if scenario == "camera-dropout":
-        camera.inject("stall", 1.5)
+        camera.inject("stall", 1.5 / time_scale)  # 1.5 s of the job
     else:
         valve.inject("silent", times=20)
     log.info("scenario_fault", scenario=scenario)
