@@ -121,7 +121,8 @@ def scaled_for(settings: Settings, time_scale: float) -> Settings:
     the daemon's side this is a cell whose tool, valve and hose are all that much quicker:
     the valve's lag and transport delay, the slew it may ask of the valve, the shortest stale
     time and the control rate (the model-following lead needs ticks well inside the valve's
-    lag: at 2x with 100 Hz it overshoots every bead start) scale with it. The daemon itself runs unchanged, on the wall clock."""
+    lag: at 2x with 100 Hz it overshoots every bead start) scale with it. The daemon itself
+    runs unchanged, on the wall clock."""
     if time_scale == 1.0:
         return settings
     a, c = settings.actuator, settings.control
