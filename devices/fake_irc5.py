@@ -56,6 +56,9 @@ class FakeRobotConfig:
     faults: tuple[str, ...] = ()
     fault_at: float = 0.4  # fraction of the job at which a fault strikes
     linger_s: float = 0.2  # keep streaming at rest after the job before closing
+    # after a session that broke, the link task waits this long before calling again, as
+    # CellctlLink.sys does (its back-off starts at 0.5 s)
+    reconnect_delay_s: float = 0.5
     controller: str = "FAKE-IRC5"
     seed: int = 0
 
@@ -133,6 +136,8 @@ class FakeIRC5:
                 pass
             finally:
                 await session.close()
+            if not done:
+                await asyncio.sleep(self.cfg.reconnect_delay_s)
         return self.report
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from cellctl.capture.layer_tops import LayerTops
 from cellctl.capture.mount import CameraMount
+from cellctl.capture.nearest import NearestPoints
 from cellctl.capture.scheduler import Capture, CaptureScheduler, FrameVerdict, Gap
 from cellctl.capture.track import BeadInfo
 from cellctl.config.schema import Settings
@@ -88,7 +89,7 @@ class CapturePipeline:
         self.scheduler = CaptureScheduler(settings.capture, settings.profiler, camera,
                                           CameraMount(settings.camera), buffer)
         self._beads: dict[int, _BeadState] = {}
-        self._layer_paths: dict[int, list[np.ndarray]] = {}  # earlier beads' xy paths
+        self._layer_paths: dict[int, NearestPoints] = {}  # earlier beads' xy path vertices
         self._current: int | None = None
         self.tops = LayerTops()  # measured crest z per layer, by position
         self._base_step: float | None = None
@@ -123,7 +124,9 @@ class CapturePipeline:
         path = track.vertices(min_spacing_mm=0.5) if track is not None else None
         if path is not None and len(path) >= 2:
             info = self._beads[self._current].info
-            self._layer_paths.setdefault(info.layer, []).append(path[:, :2])
+            xy = path[:, :2]
+            self._layer_paths.setdefault(info.layer, NearestPoints()).extend(
+                xy, np.zeros(len(xy)))
         self._current = None
 
     # --- frames ---------------------------------------------------------------------------
@@ -192,14 +195,10 @@ class CapturePipeline:
         if not paths or not info.target_width_mm:
             return None
         here = cap.mark.position_mm[:2]
-        best: tuple[float, np.ndarray] | None = None
-        for path in paths:
-            d = np.hypot(*(path - here).T)
-            i = int(np.argmin(d))
-            if best is None or d[i] < best[0]:
-                best = (float(d[i]), path[i])
-        if best is None or best[0] > NEIGHBOUR_REACH * info.target_width_mm:
+        found = paths.nearest(float(here[0]), float(here[1]))
+        if found is None or found[0] > NEIGHBOUR_REACH * info.target_width_mm:
             return None
+        best = (found[0], found[2])
         offset = float((best[1] - here) @ cap.geometry.across[:2])
         # beside this bead, not under or on it (a crossing, or the same bead's own start)
         return offset if abs(offset) >= 0.5 * info.target_width_mm else None

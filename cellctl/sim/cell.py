@@ -271,7 +271,9 @@ def _fault_time(traj) -> float:
     link lost during travel costs no flow."""
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
     starts = [float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads))]
-    return next(t for t in starts if t >= t0 + 0.45 * (t1 - t0)) + 0.5
+    at = t0 + 0.45 * (t1 - t0)
+    later = [t for t in starts if t >= at]
+    return later[0] + 0.5 if later else at  # a one-bead job: just under half way along it
 
 
 async def _inject(scenario: str, camera, valve, robot, traj, stop: threading.Event,
