@@ -45,6 +45,7 @@ camera:
     mount_error_mm: [0.0, 0.0, 0.0]   # the simulated camera's true mount, off camera.mount by this
     mount_error_deg: [0.0, 0.0, 0.0]  # (what `cellctl calibrate plane` finds and corrects)
     seed: 0
+    render_process: false     # true: render in a worker process (cellctl simulate turns it on)
   realsense:            # camera.driver: realsense only (docs/realsense.md)
     serial: null
     visual_preset: null

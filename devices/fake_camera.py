@@ -97,17 +97,25 @@ class FakeDepthCamera:
         self._lock = threading.Lock()
         self.rendered = 0
         self.dropped = 0
+        self._worker = None  # camera.fake.render_process: devices/render_worker.py
 
     @property
     def info(self) -> CameraInfo:
         return self._info
 
     def start(self) -> None:
+        if self.cfg.fake.render_process and self._worker is None:
+            from devices.render_worker import RenderWorker
+
+            self._worker = RenderWorker(self.cfg, self.scene.height_map)
         self._started = True
         self._next_t = self._now()
 
     def stop(self) -> None:
         self._started = False
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def inject(self, fault: str, seconds: float = 2.0) -> None:
         """'stall': deliver nothing for `seconds`; 'dead': the stream fails for good."""
@@ -159,8 +167,11 @@ class FakeDepthCamera:
         self.scene.advance_to(traj_t)
         position, orientation = self.scene.tool_at(traj_t)
         T = self.mount.uncorrected(position, orientation) @ self.T_mount_error  # as built
-        depth_m = self.renderer.render(self.scene.height_map, T, out=self._depth_m)
-        depth = self.sensor.apply(depth_m, self.K, self._rng)
+        if self._worker is not None:
+            depth = self._worker.render(T, int(self._rng.integers(2**63)))
+        else:
+            depth_m = self.renderer.render(self.scene.height_map, T, out=self._depth_m)
+            depth = self.sensor.apply(depth_m, self.K, self._rng)
         self.rendered += 1
         stamp = exposure + 1e-3 * self.cfg.fake.timestamp_jitter_ms * self._rng.standard_normal()
         return CameraFrame(depth, self.sensor.depth_scale_m, stamp, self._counter, self._now(),

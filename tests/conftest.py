@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+from multiprocessing import resource_tracker
 from pathlib import Path
 from types import ModuleType
 
@@ -21,6 +22,11 @@ from leaks import (  # noqa: F401
 )
 
 from cellctl.sim.beads import Bead, Sampling, Surface, sample
+
+# multiprocessing's resource tracker (the fake camera's render worker shares memory with it)
+# is one process per interpreter, with a pipe open for the interpreter's life: started here,
+# before any test, so the leak checker sees it as there from the start and not as a leak.
+resource_tracker.ensure_running()
 
 # CI runs the same examples every time (a red CI must be reproducible); a developer's run
 # explores new ones and keeps what fails in .hypothesis/ (set HYPOTHESIS_PROFILE=ci to match CI).

@@ -82,6 +82,10 @@ class FakeCameraSection(_Section):
         [0.0, 0.0, 0.0], min_length=3, max_length=3,
         description="and how it is really turned, extrinsic x, y, z in the camera frame")
     seed: int = Field(0, ge=0, description="noise seed: equal seeds give equal frames")
+    render_process: bool = Field(False, description="render in a worker process (shared "
+                                 "memory), so the simulation's ~7 ms a frame stays out of the "
+                                 "daemon's process, as with a real camera; `cellctl simulate` "
+                                 "turns it on")
 
 
 class RealSenseSection(_Section):

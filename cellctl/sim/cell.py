@@ -154,6 +154,11 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     if not closed_loop:
         settings = settings.model_copy(update={
             "control": settings.control.model_copy(update={"enabled": False})})
+    # the camera renders in a worker process, as a real one does its work in the device: the
+    # daemon's process carries only the daemon (devices/render_worker.py)
+    cam = settings.camera
+    settings = settings.model_copy(update={"camera": cam.model_copy(update={
+        "fake": cam.fake.model_copy(update={"render_process": True})})})
 
     # the valve: a real Modbus TCP server on loopback, written through the real driver; it,
     # the robot and the process run on their own loop (sim/peers.py)

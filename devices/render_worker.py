@@ -1,0 +1,126 @@
+"""The fake camera's rendering in a process of its own (`camera.fake.render_process: true`).
+
+Rendering a frame of the simulated part costs ~7 ms of numpy and OpenCV, most of a core at
+90 fps. In the daemon's process that work holds the GIL in pieces and delays the daemon's
+own loop: the simulation would measure itself, not the daemon. A real camera driver only
+copies a finished frame. So the scene's height map lives in shared memory, painted by the
+simulation where it runs, and a worker process renders it and applies the sensor model into
+a second shared buffer. A frame is one small message each way over a pipe; painting and
+rendering still alternate (the camera thread waits for the worker), so the worker never sees
+a half-painted map.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
+from typing import Any
+
+import numpy as np
+
+from cellctl.config.schema import CameraSection
+from cellctl.sim.heightmap import HeightMap
+from devices.camera import CameraError
+
+START_TIMEOUT_S = 60.0  # a spawned interpreter importing numpy, OpenCV and the renderer
+FRAME_TIMEOUT_S = 10.0
+
+
+class RenderWorker:
+    """Moves `height_map` into shared memory (the scene keeps painting it there) and renders
+    it in a worker process: `render(T_world_camera, seed)` returns the sensor's uint16 frame."""
+
+    def __init__(self, camera: CameraSection, height_map: HeightMap) -> None:
+        self._hm_shm = SharedMemory(create=True, size=height_map.heights_mm.nbytes)
+        shared = np.ndarray(height_map.heights_mm.shape, np.float32, buffer=self._hm_shm.buf)
+        shared[:] = height_map.heights_mm
+        height_map.heights_mm = shared  # painted in place from now on
+        self._hm = height_map
+        self._shape = (camera.height, camera.width)
+        self._out_shm = SharedMemory(create=True, size=camera.height * camera.width * 2)
+        self._out = np.ndarray(self._shape, np.uint16, buffer=self._out_shm.buf)
+        ctx = mp.get_context("spawn")  # not fork: the parent has threads (camera, loop)
+        self._conn, child = ctx.Pipe()
+        spec = {"camera": camera.model_dump(mode="json", by_alias=True),
+                "hm": (self._hm_shm.name, height_map.heights_mm.shape, height_map.origin_mm,
+                       height_map.resolution_mm),
+                "out": self._out_shm.name}
+        self._proc = ctx.Process(target=_serve, args=(child, spec), name="fake-camera-render",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        try:
+            ready = self._conn.poll(START_TIMEOUT_S) and self._conn.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
+            self.close()
+            raise CameraError("the fake camera's render process did not start (its error is "
+                              "on stderr; set camera.fake.render_process: false to render in "
+                              "the camera's thread)")
+
+    def render(self, T_world_camera: np.ndarray, seed: int) -> np.ndarray:
+        self._conn.send((np.asarray(T_world_camera, float), seed))
+        if not self._conn.poll(FRAME_TIMEOUT_S):
+            raise CameraError("the fake camera's render process did not answer")
+        reply = self._conn.recv()
+        if reply != "done":
+            raise CameraError(f"the fake camera's render process failed: {reply}")
+        return self._out.copy()  # the loop may hold this frame while the next is rendered
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
+            self._proc.join(5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(5.0)
+        self._conn.close()
+        self._proc.close()
+        del self._out
+        self._hm.heights_mm = np.array(self._hm.heights_mm)  # the scene keeps its part
+        for shm in (self._out_shm, self._hm_shm):
+            with contextlib.suppress(BufferError):  # a view is still held: freed with it
+                shm.close()
+            shm.unlink()
+
+
+def _serve(conn: Connection, spec: dict[str, Any]) -> None:
+    """The worker: render requests until None (its views of the shared buffers are gone by
+    the time they are closed)."""
+    camera = CameraSection.model_validate(spec["camera"])
+    name, shape, origin, resolution = spec["hm"]
+    hm_shm, out_shm = SharedMemory(name=name), SharedMemory(name=spec["out"])
+    try:
+        _render_loop(conn, camera, HeightMap(origin, resolution, np.ndarray(
+            shape, np.float32, buffer=hm_shm.buf)), out_shm)
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        hm_shm.close()
+        out_shm.close()
+        conn.close()
+
+
+def _render_loop(conn: Connection, camera: CameraSection, hm: HeightMap,
+                 out_shm: SharedMemory) -> None:
+    from cellctl.sim.heightmap_render import HeightMapRenderer
+    from devices.fake_camera import fake_intrinsics, sensor_for
+
+    out = np.ndarray((camera.height, camera.width), np.uint16, buffer=out_shm.buf)
+    K = fake_intrinsics(camera)
+    renderer = HeightMapRenderer(K, camera.width, camera.height)
+    sensor = sensor_for(camera)
+    depth_m = np.empty((camera.height, camera.width), np.float32)
+    conn.send("ready")
+    while (request := conn.recv()) is not None:
+        T, seed = request
+        try:
+            renderer.render(hm, T, out=depth_m)
+            sensor.apply(depth_m, K, np.random.default_rng(seed), out=out)
+            conn.send("done")
+        except Exception as exc:  # the parent raises it as a CameraError
+            conn.send(f"{type(exc).__name__}: {exc}")
