@@ -114,6 +114,11 @@ def _check(expect: dict, r: CellResult, db: Path) -> None:
         for cause in expect.get("corrections_absent", []):
             assert cause not in causes, (cause, causes)
         assert con.execute("SELECT COUNT(*) FROM slices WHERE flow_cmd IS NULL").fetchone()[0] == 0
+        # the job's structure as the robot announced it: one job, its layers, beads that ended
+        assert con.execute("SELECT COUNT(*) FROM jobs WHERE t_end > t_start").fetchone()[0] == 1
+        layers = {n for (n,) in con.execute("SELECT layer FROM layers WHERE t_end > t_start")}
+        assert layers == {n for (n,) in con.execute("SELECT DISTINCT layer FROM slices")}
+        assert con.execute("SELECT COUNT(*) FROM beads WHERE t_end IS NULL").fetchone()[0] == 0
         if "fill_under_beads_min" in expect:
             fills: dict[int, Counter] = {}
             for bead, fill in con.execute("SELECT bead_id, fill FROM slices WHERE ok = 1"):

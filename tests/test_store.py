@@ -106,3 +106,21 @@ def test_a_newer_schema_is_refused(tmp_path: Path) -> None:
     con.close()
     with pytest.raises(StoreError, match="newer than this cellctl"):
         connect(db)
+
+
+def test_jobs_layers_and_beads_are_opened_and_closed(tmp_path) -> None:
+    store = RunStore(tmp_path / "r.sqlite", cell="c", settings={})
+    store.start_job("part", 1.0)
+    store.start_layer(0, 1.1)
+    store.add_bead(10, 0, 6.0, 2.0, 2.0, 1.2)
+    store.end_bead(10, 3.0)
+    store.start_layer(1, 3.5)  # ends layer 0
+    store.end_job(6.0)  # ends layer 1 and the job
+    db = store.db
+    db.row_factory = None  # plain tuples
+    assert db.execute("SELECT name, t_start, t_end FROM jobs").fetchall() == [("part", 1.0, 6.0)]
+    assert db.execute("SELECT layer, t_start, t_end FROM layers ORDER BY layer").fetchall() == [
+        (0, 1.1, 3.5), (1, 3.5, 6.0)]
+    assert db.execute("SELECT t_end FROM beads").fetchall() == [(3.0,)]
+    assert db.execute("SELECT COUNT(DISTINCT job_id) FROM layers").fetchone()[0] == 1
+    store.finish()

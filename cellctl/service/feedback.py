@@ -84,6 +84,14 @@ class Feedback:
             self.bead_id = None
             if self.loop is not None:
                 self.loop.bead_end()
+            if self.store is not None:
+                self.store.end_bead(msg.bead_id, now)
+        elif self.store is not None and isinstance(msg, JobStart):
+            self.store.start_job(msg.name, now)
+        elif self.store is not None and isinstance(msg, JobEnd):
+            self.store.end_job(now)
+        elif self.store is not None and isinstance(msg, LayerStart):
+            self.store.start_layer(msg.layer, now)
         if self.store is not None and isinstance(msg, BeadStart | BeadEnd | LayerStart
                                                  | JobStart | JobEnd):
             fields = {s.name: getattr(msg, s.name) for s in msg.FIELDS}

@@ -92,6 +92,14 @@ MIGRATIONS: tuple[str, ...] = (
     ALTER TABLE runs ADD COLUMN mono_offset_s REAL;
     ALTER TABLE slices ADD COLUMN actuator_latency_ms REAL;
     """,
+    # 2 -> 3: the layers of each job, as the robot announced them
+    """
+    CREATE TABLE layers (
+        run_id INTEGER NOT NULL REFERENCES runs(id), job_id INTEGER REFERENCES jobs(id),
+        layer INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL
+    );
+    CREATE INDEX layers_by_run ON layers (run_id, layer);
+    """,
 )
 
 
@@ -155,6 +163,7 @@ class RunStore:
         self.run_id = int(cur.lastrowid)
         self._lock = threading.Lock()
         self.slices = 0
+        self.job_id: int | None = None  # the job in progress (JOB_START .. JOB_END)
         self.flow_cmd: float | None = None  # the setpoint in force, stored with each slice
 
     def add_slice(self, record: dict[str, Any]) -> None:
@@ -186,6 +195,37 @@ class RunStore:
         with self._lock, self.db:
             self.db.execute("INSERT OR REPLACE INTO beads VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
                             (self.run_id, bead_id, layer, width, height, flow, t_start))
+
+    def start_job(self, name: str, t: float) -> None:
+        """JOB_START: a job row; the layers and beads that follow belong to it."""
+        with self._lock, self.db:
+            self._end_open(t)
+            cur = self.db.execute("INSERT INTO jobs (run_id, name, t_start) VALUES (?, ?, ?)",
+                                  (self.run_id, name, t))
+        self.job_id = int(cur.lastrowid)
+
+    def end_job(self, t: float) -> None:
+        with self._lock, self.db:
+            self._end_open(t)
+        self.job_id = None
+
+    def start_layer(self, layer: int, t: float) -> None:
+        with self._lock, self.db:
+            self.db.execute("UPDATE layers SET t_end = ? WHERE run_id = ? AND t_end IS NULL",
+                            (t, self.run_id))
+            self.db.execute("INSERT INTO layers VALUES (?, ?, ?, ?, NULL)",
+                            (self.run_id, self.job_id, layer, t))
+
+    def end_bead(self, bead_id: int, t: float) -> None:
+        with self._lock, self.db:
+            self.db.execute("UPDATE beads SET t_end = ? WHERE run_id = ? AND bead_id = ?",
+                            (t, self.run_id, bead_id))
+
+    def _end_open(self, t: float) -> None:
+        """Close the job and layer still open (in the caller's transaction)."""
+        for table in ("jobs", "layers"):
+            self.db.execute(f"UPDATE {table} SET t_end = ? WHERE run_id = ? AND t_end IS NULL",
+                            (t, self.run_id))
 
     def add_correction(self, t: float, cause: str, value: float | None, detail: str) -> None:
         with self._lock, self.db:
