@@ -55,6 +55,9 @@ SCENARIOS: dict[str, str] = {
 PITCH_MM = 7.0
 RECOVERY_S = 1.0  # the issue's clog target: back within 0.2 mm in <= 1 s
 CLOG_S = 2.0
+# the process's time step: 0.1 mm of travel at 25 mm/s, finer than the 0.5 mm the score
+# samples; shorter steps only load the peers' thread, which shares the GIL with the daemon
+PROCESS_STEP_S = 0.004
 
 
 def cell_job(pitch_error_mm: float = 0.0) -> Job:
@@ -266,7 +269,7 @@ async def _process(process: ProcessSim, traj, robot, valve, stop: threading.Even
             if abs(u - watch.safe_value) < 1e-9 and traj.bead_at(tau)[0] is not None:
                 watch.safe_while_laying_s += tau - last
         last = tau
-        await asyncio.sleep(0.002)
+        await asyncio.sleep(PROCESS_STEP_S)
 
 
 def _fault_time(traj) -> float:
