@@ -18,7 +18,7 @@ from cellctl.store.db import StoreError, connect
 
 # slice columns loaded as float arrays (NULL -> NaN)
 FLOAT_COLUMNS = ("s_mm", "t", "x_mm", "y_mm", "z_mm", "width_mm", "height_mm", "area_mm2",
-                 "flow_cmd", "latency_ms", "actuator_latency_ms")
+                 "flow_cmd", "latency_ms", "actuator_latency_ms", "behind_mm")
 INT_COLUMNS = ("bead_id", "layer", "idx", "ok")
 TEXT_COLUMNS = ("fill", "reason")
 

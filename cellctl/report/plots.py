@@ -132,7 +132,11 @@ def _bead_axes(ax: Axes, data: RunData, bead_id: int, unit: str) -> Axes:
     ax.set_title(f"bead {bead_id}: {target}", fontsize=9)
     twin = ax.twinx()
     if np.isfinite(s["flow_cmd"]).any():
-        twin.plot(s["s_mm"], s["flow_cmd"], color=FLOW_COLOUR, lw=1, drawstyle="steps-post")
+        # a slice's flow_cmd is the setpoint when it was measured, with the nozzle behind_mm
+        # further on: drawn there, the flow lines up with the material it laid (a dead time
+        # and the valve's lag later)
+        at = s["s_mm"] + np.nan_to_num(s["behind_mm"], nan=0.0)
+        twin.plot(at, s["flow_cmd"], color=FLOW_COLOUR, lw=1, drawstyle="steps-post")
     twin.set_ylabel(f"flow command ({unit})" if unit else "flow command", fontsize=8,
                     color=FLOW_COLOUR)
     twin.tick_params(axis="y", labelsize=7, colors=FLOW_COLOUR)
