@@ -8,3 +8,4 @@ expect:
   faults: {CAMERA_TIMEOUT: 1, CAPTURE_GAP: 1, CONTROL_STALE: 1}
   corrections: [stale, slice]
   safe_while_laying_min_s: 0.2
+  safe_while_laying_max_s: 1.5   # ... and control came back (0.7 s here)
