@@ -1,0 +1,61 @@
+"""Every scenario of the simulated cell (`cellctl simulate`), closed loop, and the drift open
+loop beside it: one row each, the figures `cellctl simulate SCENARIO --json` prints.
+
+Targets (issue 6): the 2-layer, 10-bead job in <= 60 s here; every mark of the job a slice
+or a gap in every scenario. The width figures are the truth the process laid against the
+job's target (the "settled" one leaves out the second after each edge of a disturbance).
+Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import check, machine, summary  # noqa: E402
+
+from cellctl.config import load_settings  # noqa: E402
+from cellctl.log import configure_logging  # noqa: E402
+from cellctl.sim.cell import SCENARIOS, simulate  # noqa: E402
+
+MARKS = 210  # the cell job: 10 beads of 50 mm, a mark every 2.5 mm (speed-ramp has its own job)
+
+
+def _row(name: str, d: dict) -> str:
+    faults = ", ".join(f"{k} x{v}" if v > 1 else k for k, v in sorted(d["faults"].items()))
+    return (f"| {name} | {d['slices']} / {d['gaps']} | {d['width_rms_error_mm']} / "
+            f"{d['width_max_abs_error_mm']} | {d['width_rms_settled_mm']} | "
+            f"{d['height_rms_error_mm']} | {d['safe_while_laying_s']} | {d['latency_p99_ms']} | "
+            f"{d['wall_s']} | {faults} |")
+
+
+def main() -> int:
+    configure_logging("json", "error")
+    print(f"== the simulated cell, every scenario, {machine()}")
+    print("| scenario | slices / gap marks | width RMS / max mm | settled width RMS mm | "
+          "height RMS mm | valve safe while laying s | latency p99 ms | wall s | faults |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, closed in [(s, True) for s in SCENARIOS] + [("flow-drift", False)]:
+            settings = load_settings(None, ["logging.level=error"])
+            r = asyncio.run(simulate(settings, name, closed_loop=closed,
+                                     db_path=Path(tmp) / f"{name}-{closed}.sqlite"))
+            label = name if closed else f"{name} (open loop)"
+            results[label] = r
+            print(_row(label, r.summary()), flush=True)
+    nominal = results["nominal"]
+    check("2-layer, 10-bead job <= 60 s", nominal.wall_s <= 60.0,
+          f"{nominal.wall_s:.1f} s for a {MARKS}-mark job")
+    lost = {k: MARKS - (r.slices + r.gaps) for k, r in results.items()
+            if k != "speed-ramp" and r.slices + r.gaps != MARKS}
+    check("every mark a slice or a gap", not lost, f"unaccounted: {lost or 'none'}")
+    return summary()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
