@@ -119,6 +119,7 @@ control:
   stale_min_s: 1.0            # ... but never sooner than this
   slew_per_s: 50.0            # largest setpoint change per second (actuator units)
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
+  own_area: true              # beside a neighbour: the bead's own section (after minus before), not the profiler's
   fill_gain: 0.0              # fill-ratio correction beside the neighbour (0: off, see docs/control.md)
 
 service:

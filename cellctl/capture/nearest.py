@@ -43,14 +43,38 @@ class NearestPoints:
         self._values[self._n:need] = values
         self._n = need
 
+    def nearest_many(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and values of the nearest point to each of `xy` (M, 2); inf and NaN
+        when there are no points."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        if not self._n:
+            return np.full(len(xy), np.inf), np.full(len(xy), np.nan)
+        self._rebuild_if_due()
+        d = np.full(len(xy), np.inf)
+        idx = np.zeros(len(xy), int)
+        if self._tree is not None and self._built:
+            d, idx = self._tree.query(xy)
+            d, idx = np.asarray(d, float), np.asarray(idx, int)
+        if self._n > self._built:
+            tail = self._xy[self._built:self._n]
+            dt = np.hypot(xy[:, None, 0] - tail[None, :, 0], xy[:, None, 1] - tail[None, :, 1])
+            j = np.argmin(dt, axis=1)
+            better = dt[np.arange(len(xy)), j] < d
+            d = np.where(better, dt[np.arange(len(xy)), j], d)
+            idx = np.where(better, self._built + j, idx)
+        return d, self._values[idx]
+
+    def _rebuild_if_due(self) -> None:
+        if self._n - self._built > max(MIN_REBUILD, self._built // 4):
+            self._tree = cKDTree(self._xy[:self._n].copy())
+            self._built = self._n
+
     def nearest(self, x: float, y: float) -> tuple[float, float, np.ndarray] | None:
         """(distance, value, point) of the nearest point, or None when there is none."""
         if not self._n:
             return None
+        self._rebuild_if_due()
         tail = self._n - self._built
-        if tail > max(MIN_REBUILD, self._built // 4):
-            self._tree = cKDTree(self._xy[:self._n].copy())
-            self._built, tail = self._n, 0
         best_d, best_i = np.inf, -1
         if self._tree is not None and self._built:
             d, i = self._tree.query((x, y))

@@ -20,6 +20,7 @@ from cellctl.capture.layer_tops import LayerTops
 from cellctl.capture.mount import CameraMount
 from cellctl.capture.nearest import NearestPoints
 from cellctl.capture.scheduler import Capture, CaptureScheduler, FrameVerdict, Gap
+from cellctl.capture.surface import SurfaceMemory
 from cellctl.capture.track import BeadInfo
 from cellctl.config.schema import Settings
 from cellctl.link.pose_buffer import PoseBuffer
@@ -92,6 +93,7 @@ class CapturePipeline:
         self._layer_paths: dict[int, NearestPoints] = {}  # earlier beads' xy path vertices
         self._current: int | None = None
         self.tops = LayerTops()  # measured crest z per layer, by position
+        self.surfaces = SurfaceMemory()  # the previous bead's surface: a slice's "before"
         self._base_step: float | None = None
         self.slices = 0
         self.failed_slices = 0
@@ -127,6 +129,7 @@ class CapturePipeline:
             xy = path[:, :2]
             self._layer_paths.setdefault(info.layer, NearestPoints()).extend(
                 xy, np.zeros(len(xy)))
+        self.surfaces.close(self._current)
         self._current = None
 
     # --- frames ---------------------------------------------------------------------------
@@ -161,6 +164,12 @@ class CapturePipeline:
         record["base_step_mm"] = None if self._base_step is None else round(self._base_step, 3)
         if record["top_z_mm"] is not None:
             self.tops.add(cap.mark.layer, record["x_mm"], record["y_mm"], record["top_z_mm"])
+        record["own_area_mm2"] = None
+        if prof.ok and prof.section is not None:
+            own = self.surfaces.own_area(cap.mark.layer, geometry, prof.section,
+                                         (float(prof.left_edge_mm), float(prof.right_edge_mm)))
+            record["own_area_mm2"] = None if own is None else round(own, 4)
+            self.surfaces.add(cap.mark.bead_id, cap.mark.layer, geometry, prof.section)
         self.sink(record)
 
     def _on_layer_below(self, cap: Capture) -> tuple[SliceGeometry, float | None]:

@@ -291,6 +291,10 @@ class ControlSection(_Section):
                               "follow")
     layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
                                  "spot in layer n raises the flow over it in layer n+1")
+    own_area: bool = Field(True, description="beside a neighbour, learn from the bead's own "
+                           "section (the surface after it minus the previous bead's "
+                           "measurement of the surface before) instead of the profiler's area, "
+                           "which counts the neighbour's flank (docs/control.md, fill)")
     fill_gain: float = Field(0.0, ge=0.0, le=1.0, description="share of a fill-ratio error "
                              "beside the neighbour corrected per slice (0: off; it does not "
                              "meet its target yet, benchmarks/fill_control.py)")

@@ -39,6 +39,14 @@ def usable_for_control(record: dict) -> bool:
             and (record.get("base_step_mm") or 0.0) <= 0.3)
 
 
+def control_area(record: dict, own_area: bool) -> float:
+    """The area the controller learns from: beside a neighbour, with `control.own_area`,
+    the bead's own (the surface after minus before, capture/surface.py); else the
+    profiler's."""
+    own = record.get("own_area_mm2")
+    return float(own) if own_area and own is not None and own > 0 else float(record["area_mm2"])
+
+
 def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> tuple[float, float] | None:
     """The nozzle's xy `seconds` ahead, from the last 20 ms of poses (None: no pose yet)."""
     latest = buffer.latest()

@@ -161,7 +161,8 @@ def grooves(scene, xs: list[float], ids: list[int]) -> list[PairResult]:
     return out
 
 
-def run_fill(case: str, correct: bool, *, fps: float = 30.0, target: float = 0.35):
+def run_fill(case: str, correct: bool, *, fps: float = 30.0, target: float = 0.35,
+             own_area: bool = False):
     """'under': the third bead is laid 1.5 mm too far out (a gap); 'over': 2 mm too close."""
     from cellctl.control.geometry import GeometryCorrection, GeometryParams
 
@@ -170,7 +171,8 @@ def run_fill(case: str, correct: bool, *, fps: float = 30.0, target: float = 0.3
           5 * PITCH + shift]
     traj = plan_job(row_job(xs))
     process = ProcessSim(GAIN, 0.15, 0.05, aspect=WIDTH / HEIGHT)
-    settings = load_settings(None, [f"camera.fps={fps}", "logging.level=error"])
+    settings = load_settings(None, [f"camera.fps={fps}", "logging.level=error",
+                                    f"control.own_area={str(own_area).lower()}"])
     geometry = GeometryCorrection(GeometryParams(fill_target=target)) if correct else None
     result = run_closed_loop(traj, settings, process, geometry=geometry)
     return grooves(result.scene, xs, [b.id for b in traj.beads]), result

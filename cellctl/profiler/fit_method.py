@@ -105,6 +105,7 @@ def profile_fit(
             "top_z_mm": round(cs.offset + cs.slope * crest_x + crest_h, 4),
             **({"families": families} if families else {}),
         },
+        section=(prof.x.copy(), cs.offset + cs.slope * prof.x + prof.h),
     )
 
 

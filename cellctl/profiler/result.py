@@ -38,10 +38,18 @@ class SliceProfile:
     residual_mm: float | None = None
     n_points: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    # the binned cross-section (x across, z of the surface, both mm in the slice frame), for
+    # whoever compares it with the surface before the bead (capture/surface.py); not output
+    section: tuple[Any, Any] | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: floats rounded to micrometres, never NaN (None becomes null)."""
-        out = asdict(self)
+        section, self.section = self.section, None  # arrays: not JSON, and asdict copies them
+        try:
+            out = asdict(self)
+        finally:
+            self.section = section
+        out.pop("section")
         extra = out.pop("extra")
         for key, value in list(out.items()):
             if isinstance(value, float):

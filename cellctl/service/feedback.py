@@ -25,7 +25,12 @@ import numpy as np
 from cellctl.config.schema import Settings
 from cellctl.control.geometry import GeometryCorrection, GeometryParams
 from cellctl.control.loop import ControlLoop
-from cellctl.control.slices import nozzle_ahead, target_section_mm2, usable_for_control
+from cellctl.control.slices import (
+    control_area,
+    nozzle_ahead,
+    target_section_mm2,
+    usable_for_control,
+)
 from cellctl.link.clock import ClockEstimator
 from cellctl.link.pose_buffer import PoseBuffer
 from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerStart, Message
@@ -116,7 +121,8 @@ class Feedback:
             loop.seen()
         if self.closed_loop and usable_for_control(record):
             loop.slice(self.clock.to_pc(record["laid_robot_t"]), record["speed_laid_mm_s"],
-                       record["area_mm2"], self.settings.profiler.slice_mm)
+                       control_area(record, self.settings.control.own_area),
+                       self.settings.profiler.slice_mm)
             arrival = record["t_arrival"]
             self._waiting.append((record["bead_id"], record["index"], arrival))
 

@@ -28,6 +28,7 @@ from cellctl.control.flow import FlowController
 from cellctl.control.geometry import GeometryCorrection
 from cellctl.control.loop import PoseSpeed
 from cellctl.control.slices import (  # noqa: F401  (re-exported for callers)
+    control_area,
     controller_params,
     nozzle_ahead,
     usable_for_control,
@@ -106,7 +107,8 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
             geometry.on_slice(record)
         if feedback and usable_for_control(record):
             laid = clock.to_pc(record["laid_robot_t"])
-            controller.on_slice(laid, record["speed_laid_mm_s"], record["area_mm2"], now,
+            controller.on_slice(laid, record["speed_laid_mm_s"],
+                                control_area(record, settings.control.own_area), now,
                                 settings.profiler.slice_mm)
 
     pipeline = CapturePipeline(settings, buffer, info, sink)
