@@ -28,6 +28,7 @@ SLICE_COLUMNS = (
     "run_id", "bead_id", "layer", "idx", "s_mm", "t", "x_mm", "y_mm", "z_mm", "width_mm",
     "height_mm", "area_mm2", "centre_mm", "fill", "ok", "reason", "flow_cmd", "latency_ms",
     "speed_mm_s", "behind_mm", "top_z_mm", "turn_deg", "frame", "actuator_latency_ms",
+    "own_area_mm2",
 )
 
 MIGRATIONS: tuple[str, ...] = (
@@ -92,8 +93,10 @@ MIGRATIONS: tuple[str, ...] = (
     ALTER TABLE runs ADD COLUMN mono_offset_s REAL;
     ALTER TABLE slices ADD COLUMN actuator_latency_ms REAL;
     """,
-    # 2 -> 3: the layers of each job, as the robot announced them
+    # 2 -> 3: the layers of each job, as the robot announced them; a slice's own section
+    # beside a neighbour (capture/surface.py)
     """
+    ALTER TABLE slices ADD COLUMN own_area_mm2 REAL;
     CREATE TABLE layers (
         run_id INTEGER NOT NULL REFERENCES runs(id), job_id INTEGER REFERENCES jobs(id),
         layer INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL
