@@ -121,3 +121,23 @@ def test_marks_left_at_the_end_of_the_job_are_gaps() -> None:
     gaps = sched.take_gaps()
     assert [(g.first_index, g.last_index, g.reason) for g in gaps] == [(0, 8, GapReason.BEAD_END)]
     assert sched.counters.marks == 9 == sched.counters.gap_marks
+
+
+def test_poses_stamped_before_the_bead_end_but_arriving_after_it_still_count() -> None:
+    """The robot sends BEAD_END before the pose of the same tick, and a loaded link delivers
+    the last poses late: the bead's last 0.3 mm, and so its mark at 20 mm, must not be lost
+    (it was, now and then, in the simulated cell: a mark neither a slice nor a gap)."""
+    sched, buffer, clock = _scheduler()
+    for i in range(500):
+        _pose(buffer, clock, i, 0.0)
+    sched.bead_start(BeadInfo(1, 0, 6.0, 2.0), 500 / 250.0)
+    for i in range(500, 747):  # 20 mm/s: y = 19.68 mm at the last pose before BEAD_END
+        _pose(buffer, clock, i, 20.0 * (i - 500) / 250.0)
+    sched.bead_end(1, 750 / 250.0)
+    for i in range(747, 751):  # stamped up to the end, arriving after it: y = 20.0 mm
+        _pose(buffer, clock, i, 20.0 * (i - 500) / 250.0)
+    _pose(buffer, clock, 751, 25.0)  # after the end: not the bead's
+    sched.finish()
+    gaps = sched.take_gaps()
+    assert [(g.first_index, g.last_index) for g in gaps] == [(0, 8)]
+    assert sched.counters.marks == 9

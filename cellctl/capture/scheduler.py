@@ -158,10 +158,15 @@ class CaptureScheduler:
         if not len(t):
             return
         for bead in self._open:
-            if not bead.track.ended:
-                for ti, pi in zip(t, pos, strict=True):
-                    bead.track.add_pose(float(ti), pi)
-                self._collect(bead)
+            track = bead.track
+            # an ended bead still takes the poses stamped up to its end that arrive after
+            # BEAD_END (the robot sends the event before that tick's pose; a real controller's
+            # tasks race too): without them its last 0.1-0.3 mm, and so its last mark, go
+            if track.ended and float(t[0]) > track.end_robot_t:  # type: ignore[operator]
+                continue
+            for ti, pi in zip(t, pos, strict=True):
+                track.add_pose(float(ti), pi)  # takes none stamped after the end
+            self._collect(bead)
         self._synced_t = float(t[-1])
 
     def _feed(self, bead: _Open) -> None:
