@@ -49,7 +49,23 @@ class NearestPoints:
         xy = np.asarray(xy, float).reshape(-1, 2)
         if not self._n:
             return np.full(len(xy), np.inf), np.full(len(xy), np.nan)
-        self._rebuild_if_due()
+        d, idx = self._query(xy)
+        return d, self._values[idx]
+
+    def nearest(self, x: float, y: float) -> tuple[float, float, np.ndarray] | None:
+        """(distance, value, point) of the nearest point, or None when there is none."""
+        if not self._n:
+            return None
+        d, idx = self._query(np.array([[x, y]], float))
+        i = int(idx[0])
+        return float(d[0]), float(self._values[i]), self._xy[i].copy()
+
+    def _query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest distance and index for each row of `xy` (there are points): the tree over
+        the first `_built`, a scan over the rest."""
+        if self._n - self._built > max(MIN_REBUILD, self._built // 4):
+            self._tree = cKDTree(self._xy[:self._n].copy())
+            self._built = self._n
         d = np.full(len(xy), np.inf)
         idx = np.zeros(len(xy), int)
         if self._tree is not None and self._built:
@@ -59,30 +75,8 @@ class NearestPoints:
             tail = self._xy[self._built:self._n]
             dt = np.hypot(xy[:, None, 0] - tail[None, :, 0], xy[:, None, 1] - tail[None, :, 1])
             j = np.argmin(dt, axis=1)
-            better = dt[np.arange(len(xy)), j] < d
-            d = np.where(better, dt[np.arange(len(xy)), j], d)
+            dj = dt[np.arange(len(xy)), j]
+            better = dj < d
+            d = np.where(better, dj, d)
             idx = np.where(better, self._built + j, idx)
-        return d, self._values[idx]
-
-    def _rebuild_if_due(self) -> None:
-        if self._n - self._built > max(MIN_REBUILD, self._built // 4):
-            self._tree = cKDTree(self._xy[:self._n].copy())
-            self._built = self._n
-
-    def nearest(self, x: float, y: float) -> tuple[float, float, np.ndarray] | None:
-        """(distance, value, point) of the nearest point, or None when there is none."""
-        if not self._n:
-            return None
-        self._rebuild_if_due()
-        tail = self._n - self._built
-        best_d, best_i = np.inf, -1
-        if self._tree is not None and self._built:
-            d, i = self._tree.query((x, y))
-            best_d, best_i = float(d), int(i)
-        if tail:
-            pts = self._xy[self._built:self._n]
-            d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
-            j = int(np.argmin(d))
-            if d[j] < best_d:
-                best_d, best_i = float(d[j]), self._built + j
-        return best_d, float(self._values[best_i]), self._xy[best_i].copy()
+        return d, idx
