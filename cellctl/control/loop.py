@@ -20,6 +20,7 @@ controller's clamp and slew limit, and by the driver's own clamp.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,7 +90,6 @@ class ControlLoop:
         # after each step: (time the step ended, whether it wrote). The daemon stamps the
         # slices the step acted on with their latency to the actuator, and feeds the watchdog.
         self.after_step = after_step
-        self._kick = asyncio.Event()
         self._stepping = asyncio.Lock()  # a step now (after a slice) and the tick never overlap
         self.counters = LoopCounters()
         self.laying = False
@@ -129,11 +129,6 @@ class ControlLoop:
                                     slice_mm) is not None:
             self.counters.slices_used += 1
 
-    def kick(self) -> None:
-        """Step now rather than at the next tick: a slice moved the estimate, and its
-        correction should reach the actuator within the frame, not a tick later."""
-        self._kick.set()
-
     def link_lost(self) -> None:
         self.link_up = False
         self._go_safe_soon("link", "CONTROL_LINK_LOST", "the robot link is down")
@@ -156,22 +151,10 @@ class ControlLoop:
                 if delay < -self.period:  # fell behind (a stall): do not catch up in a burst
                     next_t = self.clock()
                     delay = 0.0
-                await self._sleep(stop, max(delay, 0.0))
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), max(delay, 0.0))
         finally:
             await self.go_safe("stop")
-
-    async def _sleep(self, stop: asyncio.Event, delay: float) -> None:
-        """Until the next tick, a kick or the stop, whichever comes first."""
-        if self._kick.is_set() or stop.is_set():
-            self._kick.clear()
-            return
-        waits = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(self._kick.wait())]
-        try:
-            await asyncio.wait(waits, timeout=delay, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for w in waits:
-                w.cancel()
-            self._kick.clear()
 
     async def step(self) -> None:
         """One tick: check the safety rules, run the controller, write if needed. Also
