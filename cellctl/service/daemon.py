@@ -31,12 +31,13 @@ from cellctl.config.schema import Settings
 from cellctl.control.flow import FlowController
 from cellctl.control.loop import ControlLoop, PoseSpeed
 from cellctl.control.slices import controller_params
-from cellctl.faults import Fault, FaultLog
+from cellctl.faults import FaultLog, store_listener
 from cellctl.link.codec import Frame
 from cellctl.link.protocol import Message
 from cellctl.link.server import RobotLink, pose_state
 from cellctl.log import get_logger
 from cellctl.service.feedback import BeadSpeed, Feedback
+from cellctl.service.notify import SystemdNotifier
 from cellctl.store import RunStore
 from devices.actuator import ActuatorError, FlowActuator
 from devices.camera import CameraError, DepthCamera
@@ -61,11 +62,9 @@ class CellDaemon:
 
     def __init__(self, settings: Settings, *, camera: DepthCamera | None,
                  actuator: FlowActuator | None, store: RunStore | None,
-                 faults: FaultLog | None = None, notifier: Any | None = None,
+                 faults: FaultLog | None = None, notifier: SystemdNotifier | None = None,
                  bead_speed: BeadSpeed | None = None, robot_port: int | None = None,
-                 control_socket: str | Path | None = None, record_to: str | None = None,
-                 record_all_frames: bool = False, keep_results: bool = False,
-                 on_event: Callable[[Message], None] | None = None,
+                 control_socket: str | Path | None = None, keep_results: bool = False,
                  on_frame: Callable[[float, Frame], None] | None = None) -> None:
         self.settings = settings
         self.faults = faults or FaultLog()
@@ -73,7 +72,6 @@ class CellDaemon:
         self.notifier = notifier
         self.actuator = actuator
         self.control_socket_path = control_socket
-        self._extra_event = on_event
         self.clock, self.buffer = pose_state(settings.robot)
         self.feedback = Feedback(settings, self.clock, self.buffer, store, bead_speed=bead_speed)
         robot_cfg = settings.robot if robot_port is None else settings.robot.model_copy(
@@ -82,8 +80,6 @@ class CellDaemon:
         if camera is not None:
             self.capture = CaptureService(settings, self.buffer, camera, self.faults,
                                           sink=self.feedback.on_record, store=store,
-                                          record_to=record_to,
-                                          record_all_frames=record_all_frames,
                                           keep_results=keep_results)
         self.link = RobotLink(robot_cfg, self.faults, buffer=self.buffer, clock=self.clock,
                               on_event=self._on_event, on_frame=on_frame,
@@ -95,14 +91,13 @@ class CellDaemon:
             self.capture.after_frame = self.feedback.after_frame
         self._socket: Any | None = None
         self._started_t = time.monotonic()
-        self._last_ping = -1e9
         self._last_flush = 0.0
         self._fps_mark: tuple[float, int] = (self._started_t, 0)
         self._fps = 0.0
         self._started: list[str] = []  # what start() brought up, for an orderly shutdown
         self._shut = False
         if store is not None:
-            self.faults.subscribe(self._store_fault)
+            self.faults.subscribe(store_listener(store))
 
     def _control_loop(self, actuator: FlowActuator) -> ControlLoop:
         c = self.settings.control
@@ -135,13 +130,6 @@ class CellDaemon:
         if self.capture is not None:
             self.capture.on_robot_event(msg)
         self.feedback.on_event(msg)
-        if self._extra_event is not None:
-            self._extra_event(msg)
-
-    def _store_fault(self, f: Fault) -> None:
-        assert self.store is not None
-        self.store.add_fault(f.monotonic, f.code, f.severity, f.message, f.detail, f.action,
-                             f.repeats)
 
     def _flush_faults(self, now: float) -> None:
         """Once a second: the counts of faults folded as repeats reach the journal and the
@@ -151,11 +139,8 @@ class CellDaemon:
             self.faults.flush(due_only=True)
 
     def _feed_watchdog(self, now: float) -> None:
-        n = self.notifier
-        interval = getattr(n, "watchdog_interval_s", None) if n is not None else None
-        if interval and now - self._last_ping >= interval / 2:
-            self._last_ping = now
-            n.watchdog()
+        if self.notifier is not None:
+            self.notifier.watchdog_if_due(now)
 
     # --- lifecycle -------------------------------------------------------------------------------
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -60,10 +61,8 @@ class Feedback:
         self.last_slice: dict[str, Any] | None = None
         self.slices = 0
         self.gap_marks = 0
-        self.layer: int | None = None
-        self.bead_id: int | None = None
         self._waiting: list[tuple[int, int, float]] = []  # (bead, index, frame arrival)
-        self.latencies_ms: list[float] = []  # the last LATENCY_WINDOW slices' to the write
+        self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)  # the last slices', to the write
         self._step_task: asyncio.Task | None = None
 
     def attach(self, loop: ControlLoop) -> None:
@@ -77,7 +76,6 @@ class Feedback:
     def on_event(self, msg: Message) -> None:
         now = self.now()
         if isinstance(msg, BeadStart):
-            self.bead_id, self.layer = msg.bead_id, msg.layer
             if self.loop is not None:
                 self.loop.bead_start(target_section_mm2(msg.target_width, msg.target_height),
                                      msg.nominal_flow, self.bead_speed(msg))
@@ -86,7 +84,6 @@ class Feedback:
                 self.store.add_bead(msg.bead_id, msg.layer, msg.target_width,
                                     msg.target_height, msg.nominal_flow, now)
         elif isinstance(msg, BeadEnd):
-            self.bead_id = None
             if self.loop is not None:
                 self.loop.bead_end()
             if self.store is not None:
@@ -163,7 +160,6 @@ class Feedback:
                 if self.store is not None:
                     self.store.set_actuator_latency(bead_id, index, round(latency, 3))
             self._waiting.clear()
-            del self.latencies_ms[:-LATENCY_WINDOW]
         loop = self.loop
         if loop is not None and loop.controller.corrections:
             if self.store is not None:

@@ -340,13 +340,13 @@ def _score(scenario, closed_loop, traj, process, daemon: CellDaemon, store,
     h = np.concatenate(errs_h) if errs_h else np.array([np.nan])
     results = daemon.capture.results if daemon.capture is not None else []
     slices = [r for r in results if r["type"] == "slice"]
-    lat = daemon.feedback.latencies_ms
+    p99 = daemon.feedback.latency_p99_ms()
     return CellResult(
         scenario, closed_loop, slices=len(slices),
         gaps=sum(r["marks"] for r in results if r["type"] == "gap"),
         width_rms_error_mm=float(np.sqrt(np.nanmean(w**2))),
         height_rms_error_mm=float(np.sqrt(np.nanmean(h**2))),
         width_max_abs_error_mm=float(np.nanmax(np.abs(w))),
-        faults=dict(daemon.faults.counts), latency_p99_ms=float(np.percentile(lat, 99)) if lat
-        else math.nan, wall_s=time.monotonic() - wall0, run_db=str(store.path),
+        faults=dict(daemon.faults.counts), latency_p99_ms=math.nan if p99 is None else p99,
+        wall_s=time.monotonic() - wall0, run_db=str(store.path),
         run_id=store.run_id)
