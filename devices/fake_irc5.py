@@ -11,6 +11,7 @@ jump the clock (as a program restart does), flood, speak another protocol versio
 from __future__ import annotations
 
 import asyncio
+import math
 import random
 import time
 from dataclasses import dataclass, field
@@ -99,6 +100,10 @@ class FakeIRC5:
     def program_time(self, pc_t: float) -> float:
         """Where in the job the program is, in trajectory time."""
         return (pc_t - self._t0) * self.cfg.time_scale + float(self.traj.t[0])
+
+    def pc_time(self, program_t: float) -> float:
+        """When (PC clock) the program is at trajectory time `program_t`: program_time's inverse."""
+        return self._t0 + (program_t - float(self.traj.t[0])) / self.cfg.time_scale
 
     # --- sessions ------------------------------------------------------------------------------
 
@@ -238,6 +243,7 @@ class _Session:
         t_end = float(traj.t[-1])
         fault_time = float(traj.t[0]) + cfg.fault_at * (t_end - float(traj.t[0]))
         next_tick = time.monotonic()
+        last_pc_t = -math.inf  # the previous tick's stamp
         while True:
             now = time.monotonic()
             if now < next_tick:
@@ -261,8 +267,15 @@ class _Session:
                 if ev.kind == "bead_start" and robot._held:
                     break  # a hold is honoured at the next bead start
                 events.pop(0)
-                frames.append(self._event_message(ev, t_s, t_us))
+                # stamped when it happened, as the motion task stamps it at the point (RAPID
+                # CC_Push after WaitRob \InPos), not when this tick carries it: a tick late by
+                # a held-up thread would otherwise start the bead's arc length mid-bead. An
+                # event due before the last tick was held back (a hold): stamped now.
+                ev_pc = robot.pc_time(ev.t)
+                ev_s, ev_us, _ = self._stamp(ev_pc if ev_pc > last_pc_t else pc_t)
+                frames.append(self._event_message(ev, ev_s, ev_us))
                 robot.report.events += 1
+            last_pc_t = pc_t
             pos = traj.position_at(min(prog, t_end))
             frames.append(Pose(t_s, t_us, *map(float, pos), *map(float, traj.orientation[0])))
             self.writer.write(b"".join(self._frame(m) for m in frames))

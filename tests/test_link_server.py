@@ -193,6 +193,20 @@ async def test_second_robot_is_busy_and_same_robot_supersedes():
     await link.close()
 
 
+async def test_events_are_stamped_when_they_happened_not_when_a_tick_carries_them(trajectory):
+    # At 25x a 4 ms tick carries 100 ms of program: a tick's stamp would put a BEAD_START up to
+    # 4 ms (of robot time) after the tool left the bead's first point, and the daemon would
+    # start the bead's arc length that far into it (a late tick once lost a bead's last mark).
+    events = []
+    link, _ = await _link(on_event=events.append)
+    fake = await _fake(link, trajectory)
+    planned = [fake.robot_time(fake.pc_time(ev.t)) for ev in trajectory.events]
+    got = [e.robot_time for e in events]
+    assert len(got) == len(planned)
+    assert np.max(np.abs(np.subtract(got, planned))) < 2e-6  # the stamp's microsecond
+    await link.close()
+
+
 async def test_hold_is_honoured_at_the_next_bead_and_resume_releases(trajectory):
     events = []
     link, faults = await _link(on_event=events.append)
