@@ -120,7 +120,9 @@ control:
   slew_per_s: 50.0            # largest setpoint change per second (actuator units)
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
   own_area: true              # beside a neighbour: the bead's own section (after minus before), not the profiler's
-  fill_gain: 0.0              # fill-ratio correction beside the neighbour (0: off, see docs/control.md)
+  fill_correction: true       # a gap or crowding beside the bead before: the section changed there
+  fill_pitch_mm: null         # the planned distance between neighbours (null: learned from the beads)
+  fill_max_scale: 1.6         # the most the fill correction widens a section
 
 service:
   control_socket: cellctl.sock  # `cellctl status` asks here (Unix socket, 0660; relative: the working directory)

@@ -83,7 +83,7 @@ class CapturePipeline:
     """Feed `on_robot_event` and `on_frame` in arrival order; records go to `sink`."""
 
     def __init__(self, settings: Settings, buffer: PoseBuffer, camera: CameraInfo,
-                 sink: Sink) -> None:
+                 sink: Sink, *, surfaces: SurfaceMemory | None = None) -> None:
         self.settings = settings
         self.camera = camera
         self.sink = sink
@@ -93,7 +93,8 @@ class CapturePipeline:
         self._layer_paths: dict[int, NearestPoints] = {}  # earlier beads' xy path vertices
         self._current: int | None = None
         self.tops = LayerTops()  # measured crest z per layer, by position
-        self.surfaces = SurfaceMemory()  # the previous bead's surface: a slice's "before"
+        # the previous bead's surface: a slice's "before", and the fill correction's neighbour
+        self.surfaces = surfaces if surfaces is not None else SurfaceMemory()
         self._base_step: float | None = None
         self.slices = 0
         self.failed_slices = 0

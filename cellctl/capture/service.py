@@ -23,6 +23,7 @@ from cellctl.capture.pump import CameraPump
 from cellctl.capture.recording import RecordingWriter
 from cellctl.capture.scheduler import FrameVerdict
 from cellctl.capture.slot import LatestFrameSlot, SlotClosed
+from cellctl.capture.surface import SurfaceMemory
 from cellctl.config.schema import Settings
 from cellctl.faults import FaultLog
 from cellctl.link.pose_buffer import PoseBuffer, PoseSample
@@ -42,7 +43,8 @@ class CaptureService:
                  faults: FaultLog, *, sink: Callable[[dict[str, Any]], None] | None = None,
                  record_to: str | None = None, record_all_frames: bool = False,
                  store: RunStore | None = None, keep_results: bool = True,
-                 after_frame: Callable[[], Awaitable[None]] | None = None) -> None:
+                 after_frame: Callable[[], Awaitable[None]] | None = None,
+                 surfaces: SurfaceMemory | None = None) -> None:
         self.settings = settings
         self.buffer = buffer
         self.camera = camera
@@ -59,6 +61,7 @@ class CaptureService:
         self._keep = keep_results
         self.after_frame = after_frame  # awaited after each frame's slices (the control step)
         self.store = store  # every slice and gap committed before the next is taken
+        self.surfaces = surfaces  # shared with the fill correction (control/geometry.py)
 
     # --- link callbacks (the link's reader calls these, in the loop) -----------------------
 
@@ -93,7 +96,8 @@ class CaptureService:
         if self._record_to:
             self.recorder = RecordingWriter(self._record_to, self.settings, info,
                                             all_frames=self._record_all)
-        self.pipeline = CapturePipeline(self.settings, self.buffer, info, self._emit)
+        self.pipeline = CapturePipeline(self.settings, self.buffer, info, self._emit,
+                                        surfaces=self.surfaces)
         log.info("camera_started", model=info.model, serial=info.serial,
                  stream=f"{info.width}x{info.height}@{info.fps:g}",
                  timestamps=info.timestamp_source)

@@ -86,3 +86,14 @@ class SurfaceMemory:
         # profiler fits now is no substitute: the neighbour tilts it
         z_before = np.interp(x, x[hit], zb[hit] - 1000.0 * float(geometry.origin[2]))
         return float(np.trapezoid(z - z_before, x))
+
+    def before_at(self, layer: int, xy_mm: np.ndarray) -> np.ndarray:
+        """The surface the previous bead of `layer` left, world z (mm) at each (x, y) point;
+        NaN where its slices saw nothing within `MATCH_MM` (or no bead was measured yet)."""
+        xy = np.asarray(xy_mm, float).reshape(-1, 2)
+        before = self._before.get(layer)
+        if before is None:
+            return np.full(len(xy), np.nan)
+        d, z = before.nearest_many(xy)
+        return np.where(d <= MATCH_MM, z, np.nan)
+

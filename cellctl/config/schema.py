@@ -295,9 +295,16 @@ class ControlSection(_Section):
                            "section (the surface after it minus the previous bead's "
                            "measurement of the surface before) instead of the profiler's area, "
                            "which counts the neighbour's flank (docs/control.md, fill)")
-    fill_gain: float = Field(0.0, ge=0.0, le=1.0, description="share of a fill-ratio error "
-                             "beside the neighbour corrected per slice (0: off; it does not "
-                             "meet its target yet, benchmarks/fill_control.py)")
+    fill_correction: bool = Field(True, description="beside the bead laid before, change "
+                                  "the section where the bead being laid lies further from it "
+                                  "than planned (a gap) or closer (crowding), by the strip of "
+                                  "layer that differs (docs/control.md, fill)")
+    fill_pitch_mm: float | None = Field(None, gt=0.0, le=1000.0, description="the planned "
+                                        "distance between neighbouring beads; null: learned "
+                                        "from the first beads laid beside a neighbour")
+    fill_max_scale: float = Field(1.6, ge=1.0, le=3.0, description="the most the fill "
+                                  "correction widens a bead's section (a wider gap closes over "
+                                  "the layers above, not in one bead)")
 
 
 class ServiceSection(_Section):

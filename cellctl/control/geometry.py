@@ -14,70 +14,175 @@ spot gets more material, a high spot less, within [min_scale, max_scale]. Borish
 (ORNL) corrected -100 % to +50 % height deviations to within 10 % of a layer in two layers
 this way on a large-scale extruder.
 
-Beside the neighbour: fill. The profiler's fill ratio is the groove between this bead and
-the one laid before it, over the lower crest. A ratio below its target means the beads do
-not meet (under); above it, material piles up between them (over). The bead being laid is
-scaled by exp(s), where s integrates k (r* - r) over its slices: wider to close a gap,
-narrower to stop crowding. The scale carries on to the next bead, because the cause (a pitch error, a
-neighbour laid thin) usually persists. A neighbour-side flow change needs two beads: the one
-beside the defect and the one after it.
+Beside the neighbour: fill (fill.py). Where the bead being laid lies further from the bead
+before it than planned (a gap) or closer (crowding), or beside a neighbour laid wide or thin,
+its section is changed there by the space that differs: found from the surface the
+neighbour's slices measured, at the place the material commanded now will land, so without
+the look-behind's dead time. Nothing carries on to the next bead, which has a pitch of its
+own.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from cellctl.capture.layer_tops import LayerTops
+from cellctl.capture.surface import SurfaceMemory
+from cellctl.config.schema import Settings
+from cellctl.control.fill import FillParams, PitchReference, fill_scale, neighbour_crest
+from cellctl.control.slices import Ahead, target_section_mm2
+
+ACROSS_MM = 0.1  # the spacing of the neighbour's surface sampled across the path
+REFRESH_MM = 0.5  # the fill prediction is made again once the nozzle has moved this far
+CREST_WINDOW = 5  # crest readings (every REFRESH_MM of travel) a correction stands on
+RECORD_STEP = 0.02  # a fill factor that moved this much since the last record is recorded
 
 
 @dataclass
 class GeometryParams:
     learning_gain: float = 1.0  # L: the share of the layer below's error the next layer fixes
-    fill_target: float = 0.35  # r*: the groove ratio of beads at their planned pitch
-    fill_gain: float = 1.0  # k: log area change per unit of fill-ratio error
-    fill_rate: float = 0.15  # share of each slice's fill error integrated into the scale
     min_scale: float = 0.5
     max_scale: float = 3.0
+    fill: FillParams | None = None  # None: no fill correction
+
+
+@dataclass
+class _Bead:
+    """What the fill correction learns from the bead being laid, for the one after it."""
+
+    bead_id: int
+    layer: int
+    target_area: float
+    pitches: list[float] = field(default_factory=list)
+    factors: list[float] = field(default_factory=list)  # the fill factors it was laid with
+    start_xy: tuple[float, float] | None = None  # where its first prediction was made
 
 
 @dataclass
 class GeometryCorrection:
     params: GeometryParams = field(default_factory=GeometryParams)
     heights: LayerTops = field(default_factory=LayerTops)  # here: height missing, per layer
-    log_fill_scale: float = 0.0
+    surface: SurfaceMemory | None = None  # the neighbour's surface (the capture pipeline's)
+    layer_to_layer: bool = True
     current_layer: int = 0
+    target_width_mm: float = 1.0
     target_height_mm: float = 1.0
+    laying: bool = False
+    fill_scale: float = 1.0  # the fill correction in force (status, tests)
+    pitch: PitchReference | None = None
+    # what the fill correction laid the previous bead of the layer with beyond its target
+    neighbour_excess_mm2: float = 0.0
+    # fill corrections as they change (cause, factor, why), for the store: drained by the owner
+    corrections: list[tuple[str, float, str]] = field(default_factory=list)
+    _bead: _Bead | None = None
+    _fill_at: tuple[float, float] | None = None
+    _recorded: float = 1.0  # the fill factor last recorded
 
-    def start_bead(self, layer: int, target_height_mm: float) -> None:
+    def __post_init__(self) -> None:
+        if self.params.fill is not None and self.pitch is None:
+            self.pitch = PitchReference(0.0, self.params.fill.pitch_mm)
+
+    def start_bead(self, bead_id: int, layer: int, target_width_mm: float,
+                   target_height_mm: float) -> None:
+        self._finish_bead(layer)
         self.current_layer = layer
+        self.target_width_mm = target_width_mm
         self.target_height_mm = target_height_mm
+        self.laying = True
+        self.fill_scale, self._fill_at = 1.0, None
+        self._bead = _Bead(bead_id, layer, target_section_mm2(target_width_mm, target_height_mm))
+        if self.pitch is not None and self.params.fill is not None:
+            self.pitch.dead_band_mm = self.params.fill.dead_band * target_width_mm
+
+    def end_bead(self) -> None:
+        self.laying = False
+        self.fill_scale, self._fill_at = 1.0, None
+
+    def _finish_bead(self, next_layer: int) -> None:
+        """The bead before this one: its pitch for the reference, its area for its neighbour."""
+        bead, self._bead = self._bead, None
+        self.neighbour_excess_mm2 = 0.0
+        if bead is None or bead.layer != next_layer:
+            return
+        if bead.pitches and self.pitch is not None:
+            self.pitch.learn(float(np.median(bead.pitches)))
+        if bead.factors:
+            self.neighbour_excess_mm2 = (float(np.median(bead.factors)) - 1.0) * bead.target_area
 
     def on_slice(self, record: dict) -> None:
-        """Learn from a measured slice: its height error for the next layer, its fill for
-        the bead being laid."""
+        """Learn from a measured slice: its height error, for the next layer."""
         if not record.get("ok"):
             return
         top = record.get("top_z_mm")
         if top is not None:
             self.heights.add(record["layer"], record["x_mm"], record["y_mm"],
                              record["z_mm"] - top)  # the nozzle path is the layer's top
-        ratio = record.get("fill_ratio")
-        if ratio is not None and record.get("fill") in ("under", "normal", "over") \
-                and record["layer"] == self.current_layer:
-            p = self.params
-            err = p.fill_gain * (p.fill_target - float(ratio))
-            limit = math.log(p.max_scale)
-            self.log_fill_scale = min(max(self.log_fill_scale + p.fill_rate * err, -limit),
-                                      limit)
 
-    def scale_at(self, x_mm: float, y_mm: float) -> float:
-        """The factor on the target area for the nozzle at (x, y) now."""
+    def scale_at(self, at: Ahead) -> float:
+        """The factor on the target area where the material commanded now will land."""
         p = self.params
-        scale = math.exp(self.log_fill_scale)
-        if self.current_layer > 0:
-            d = self.heights.value(self.current_layer - 1, x_mm, y_mm)
+        scale = 1.0
+        if self.layer_to_layer and self.current_layer > 0:
+            d = self.heights.value(self.current_layer - 1, at.x, at.y)
             if d is not None:
                 h = self.target_height_mm
                 scale *= max(h + p.learning_gain * d, 0.0) ** 2 / h**2
+        scale *= self._fill(at)
         return min(max(scale, p.min_scale), p.max_scale)
+
+    def _fill(self, at: Ahead) -> float:
+        fill, surface, bead = self.params.fill, self.surface, self._bead
+        if fill is None or surface is None or bead is None or not self.laying \
+                or at.heading == (0.0, 0.0):
+            return 1.0
+        if self._fill_at is not None and np.hypot(at.x - self._fill_at[0],
+                                                  at.y - self._fill_at[1]) < REFRESH_MM:
+            return self.fill_scale
+        self._fill_at = (at.x, at.y)
+        w, h = self.target_width_mm, self.target_height_mm
+        if bead.start_xy is None:
+            bead.start_xy = (at.x, at.y)
+        if np.hypot(at.x - bead.start_xy[0], at.y - bead.start_xy[1]) < w:
+            # the bead's start cap, and a heading still partly the travel move's: the
+            # neighbour would be sampled along, not across (as usable_for_control skips it)
+            return 1.0
+        u = np.arange(-2.0 * w, 2.0 * w + 0.5 * ACROSS_MM, ACROSS_MM)
+        across = np.array([at.heading[1], -at.heading[0]])
+        xy = np.array([at.x, at.y]) + np.outer(u, across)
+        before = surface.before_at(self.current_layer, xy) - (at.z - h)  # over the base
+        crest = neighbour_crest(u, before, w, h)
+        self.fill_scale = 1.0
+        if crest is None:
+            return 1.0
+        bead.pitches.append(crest)
+        # a pitch error is steady along the bead: the last CREST_WINDOW readings must agree
+        # within the dead band, so an odd one (the neighbour's end cap, a shadow, the ahead
+        # point past the bead's end) does not move the valve
+        recent = bead.pitches[-CREST_WINDOW:]
+        crest = float(np.median(recent))
+        steady = len(recent) == CREST_WINDOW and max(recent) - min(recent) <= fill.dead_band * w
+        planned = self.pitch.pitch_mm if self.pitch is not None else None
+        if planned is not None and steady:
+            self.fill_scale = fill_scale(crest, planned, self.neighbour_excess_mm2, w, h,
+                                         bead.target_area, fill)
+        bead.factors.append(self.fill_scale)
+        if abs(self.fill_scale - self._recorded) >= RECORD_STEP:
+            self._recorded = self.fill_scale
+            self.corrections.append((
+                "fill", self.fill_scale,
+                f"bead {bead.bead_id}: section x{self.fill_scale:.3f}; neighbour crest "
+                f"{crest:.2f} mm away, planned pitch {planned:.2f} mm, neighbour laid "
+                f"{self.neighbour_excess_mm2:+.2f} mm^2 beyond its target"))
+        return self.fill_scale
+
+
+def geometry_correction(settings: Settings) -> GeometryCorrection:
+    """The corrections `control.*` asks for, with a surface memory of their own (the capture
+    pipeline fills it: pass `.surface` to it)."""
+    c = settings.control
+    fill = (FillParams(max_scale=c.fill_max_scale, pitch_mm=c.fill_pitch_mm)
+            if c.fill_correction else None)
+    return GeometryCorrection(GeometryParams(fill=fill), surface=SurfaceMemory(),
+                              layer_to_layer=c.layer_to_layer)

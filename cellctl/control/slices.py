@@ -4,6 +4,9 @@ parameters from the settings, where the nozzle is heading. Shared by the daemon
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 from cellctl.config.schema import Settings
 from cellctl.control.flow import ControllerParams
 from cellctl.link.pose_buffer import PoseBuffer
@@ -47,8 +50,18 @@ def control_area(record: dict, own_area: bool) -> float:
     return float(own) if own_area and own is not None and own > 0 else float(record["area_mm2"])
 
 
-def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> tuple[float, float] | None:
-    """The nozzle's xy `seconds` ahead, from the last 20 ms of poses (None: no pose yet)."""
+class Ahead(NamedTuple):
+    """Where the material commanded now will land: the nozzle's position then (mm) and its
+    heading (a horizontal unit vector; (0, 0) at a standstill)."""
+
+    x: float
+    y: float
+    z: float
+    heading: tuple[float, float]
+
+
+def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> Ahead | None:
+    """The nozzle `seconds` ahead, from the last 20 ms of poses (None: no pose yet)."""
     latest = buffer.latest()
     if latest is None:
         return None
@@ -56,5 +69,8 @@ def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> tuple[float, float] | No
     if len(t) >= 2 and t[-1] > t[0]:
         v = (pos[-1] - pos[0]) / (t[-1] - t[0])
         p = pos[-1] + v * seconds
-        return float(p[0]), float(p[1])
-    return float(latest.position[0]), float(latest.position[1])
+        n = float(math.hypot(v[0], v[1]))
+        heading = (float(v[0] / n), float(v[1] / n)) if n > 1e-6 else (0.0, 0.0)
+        return Ahead(float(p[0]), float(p[1]), float(p[2]), heading)
+    p = latest.position
+    return Ahead(float(p[0]), float(p[1]), float(p[2]), (0.0, 0.0))

@@ -11,6 +11,7 @@ Each is run open loop (feedforward only) and closed loop; the truth is the laid 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,18 +162,21 @@ def grooves(scene, xs: list[float], ids: list[int]) -> list[PairResult]:
     return out
 
 
-def run_fill(case: str, correct: bool, *, fps: float = 30.0, target: float = 0.35,
-             own_area: bool = False):
-    """'under': the third bead is laid 1.5 mm too far out (a gap); 'over': 2 mm too close."""
-    from cellctl.control.geometry import GeometryCorrection, GeometryParams
+def run_fill(case: str, correct: bool, *, fps: float = 30.0, own_area: bool = False,
+             standoff_mm: float = math.inf):
+    """'under': the third bead is laid 1.5 mm too far out (a gap); 'over': 2 mm too close.
+    `correct`: with the fill correction (control.fill_correction). `standoff_mm`: the nozzle
+    caps the bead's height there (more material then makes it wider, not taller)."""
+    from cellctl.control.geometry import geometry_correction
 
     shift = 1.5 if case == "under" else -2.0
     xs = [0.0, PITCH, 2 * PITCH + shift, 3 * PITCH + shift, 4 * PITCH + shift,
           5 * PITCH + shift]
     traj = plan_job(row_job(xs))
-    process = ProcessSim(GAIN, 0.15, 0.05, aspect=WIDTH / HEIGHT)
+    process = ProcessSim(GAIN, 0.15, 0.05, aspect=WIDTH / HEIGHT, max_height_mm=standoff_mm)
     settings = load_settings(None, [f"camera.fps={fps}", "logging.level=error",
-                                    f"control.own_area={str(own_area).lower()}"])
-    geometry = GeometryCorrection(GeometryParams(fill_target=target)) if correct else None
+                                    f"control.own_area={str(own_area).lower()}",
+                                    f"control.fill_correction={str(correct).lower()}"])
+    geometry = geometry_correction(settings)
     result = run_closed_loop(traj, settings, process, geometry=geometry)
     return grooves(result.scene, xs, [b.id for b in traj.beads]), result

@@ -80,7 +80,8 @@ class CellDaemon:
         if camera is not None:
             self.capture = CaptureService(settings, self.buffer, camera, self.faults,
                                           sink=self.feedback.on_record, store=store,
-                                          keep_results=keep_results)
+                                          keep_results=keep_results,
+                                          surfaces=self.feedback.geometry.surface)
         self.link = RobotLink(robot_cfg, self.faults, buffer=self.buffer, clock=self.clock,
                               on_event=self._on_event, on_frame=on_frame,
                               on_pose=self.capture.on_pose if self.capture else None,

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from cellctl.config.schema import Settings
-from cellctl.control.geometry import GeometryCorrection, GeometryParams
+from cellctl.control.geometry import geometry_correction
 from cellctl.control.loop import ControlLoop
 from cellctl.control.slices import (
     control_area,
@@ -56,7 +56,7 @@ class Feedback:
         self.now = now
         self.closed_loop = settings.control.enabled
         self.bead_speed = bead_speed or (lambda _msg: settings.control.nominal_speed_mm_s)
-        self.geometry = GeometryCorrection(GeometryParams(fill_gain=settings.control.fill_gain))
+        self.geometry = geometry_correction(settings)
         self.loop: ControlLoop | None = None
         self.last_slice: dict[str, Any] | None = None
         self.slices = 0
@@ -68,7 +68,10 @@ class Feedback:
     def attach(self, loop: ControlLoop) -> None:
         self.loop = loop
         loop.after_step = self.after_step
-        if self.settings.control.layer_to_layer:
+        c = self.settings.control
+        # corrections from measurements, so feedback too: open loop (control.enabled false)
+        # runs the feedforward alone
+        if self.closed_loop and (c.layer_to_layer or c.fill_correction):
             loop.area_scale_fn = self.area_scale
 
     # --- robot events ------------------------------------------------------------------------
@@ -79,13 +82,14 @@ class Feedback:
             if self.loop is not None:
                 self.loop.bead_start(target_section_mm2(msg.target_width, msg.target_height),
                                      msg.nominal_flow, self.bead_speed(msg))
-            self.geometry.start_bead(msg.layer, msg.target_height)
+            self.geometry.start_bead(msg.bead_id, msg.layer, msg.target_width, msg.target_height)
             if self.store is not None:
                 self.store.add_bead(msg.bead_id, msg.layer, msg.target_width,
                                     msg.target_height, msg.nominal_flow, now)
         elif isinstance(msg, BeadEnd):
             if self.loop is not None:
                 self.loop.bead_end()
+            self.geometry.end_bead()
             if self.store is not None:
                 self.store.end_bead(msg.bead_id, now)
         elif self.store is not None and isinstance(msg, JobStart):
@@ -146,7 +150,7 @@ class Feedback:
         assert loop is not None
         p = loop.controller.params
         at = nozzle_ahead(self.buffer, p.dead_time_s + p.lag_s / p.advance)
-        return 1.0 if at is None else self.geometry.scale_at(*at)
+        return 1.0 if at is None else self.geometry.scale_at(at)
 
     # --- after the control step ----------------------------------------------------------------
 
@@ -160,6 +164,11 @@ class Feedback:
                 if self.store is not None:
                     self.store.set_actuator_latency(bead_id, index, round(latency, 3))
             self._waiting.clear()
+        if self.geometry.corrections:
+            if self.store is not None:
+                for cause, factor, detail in self.geometry.corrections:
+                    self.store.add_correction(t_done, cause, round(factor, 4), detail)
+            self.geometry.corrections.clear()
         loop = self.loop
         if loop is not None and loop.controller.corrections:
             if self.store is not None:

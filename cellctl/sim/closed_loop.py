@@ -111,7 +111,8 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
                                 control_area(record, settings.control.own_area), now,
                                 settings.profiler.slice_mm)
 
-    pipeline = CapturePipeline(settings, buffer, info, sink)
+    pipeline = CapturePipeline(settings, buffer, info, sink,
+                               surfaces=geometry.surface if geometry is not None else None)
     robot_offset = 1000.0
     events = sorted(traj.events, key=lambda e: e.t)
     ev_i = pose_i = 0
@@ -143,9 +144,11 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
                 bead_now = traj.beads.index(b)
                 controller.start_bead(target_area(b), b.nominal_flow, b.speed_mm_s)
                 if geometry is not None:
-                    geometry.start_bead(b.layer, b.height_mm)
+                    geometry.start_bead(b.id, b.layer, b.width_mm, b.height_mm)
             elif ev.kind == "bead_end":
                 bead_now = None
+                if geometry is not None:
+                    geometry.end_bead()
             if msg is not None:
                 pipeline.on_robot_event(msg)
             ev_i += 1
@@ -157,8 +160,7 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
                 # ahead of the nozzle
                 ahead = controller.params.dead_time_s + (controller.params.lag_s
                                                          / controller.params.advance)
-                x, y = nozzle_ahead(buffer, ahead)
-                controller.area_scale = geometry.scale_at(x, y)
+                controller.area_scale = geometry.scale_at(nozzle_ahead(buffer, ahead))
             u = controller.tick(now, v, acc, laying=bead_now is not None)
             next_tick += 1.0 / control_hz
         # the process at the nozzle (true state)

@@ -7,3 +7,4 @@ expect:
   height_rms_max_mm: 0.15
   faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT]
   safe_while_laying_max_s: 0.3   # only the first tick of each bead starts from the safe value
+  corrections_absent: [fill] # a row at its planned pitch is left alone by the fill correction

@@ -1,7 +1,9 @@
-# Beads 3-5 of each layer laid 1.5 mm further out: the gap beside bead 2 widens. Not
-# corrected yet (issue 5); the profiler must see it as under-filled.
+# Beads 3-5 of each layer laid 1.5 mm further out: the gap beside bead 2 widens. The profiler
+# must see it as under-filled, and the fill correction must widen bead 3 where it lies beside
+# the gap (a correction with cause `fill`), once the first pair has taught it the pitch.
 scenario: underfill
 expect:
   marks: 210
   min_slices: 200
   fill_under_beads_min: 1    # beads with most of their slices 'under' against the neighbour
+  corrections: [slice, fill]
