@@ -17,8 +17,7 @@ ALONG_Y = (0.0, 1.0)
 
 
 def slice_(layer: int, y: float, top: float, *, z: float = 2.0) -> dict:
-    return {"ok": True, "layer": layer, "x_mm": 0.0, "y_mm": y, "z_mm": z, "top_z_mm": top,
-            "bead_id": -1}
+    return {"ok": True, "layer": layer, "x_mm": 0.0, "y_mm": y, "z_mm": z, "top_z_mm": top}
 
 
 def at(x: float, y: float, z: float = H) -> Ahead:
@@ -79,11 +78,6 @@ class Row:
             geom = SliceGeometry(np.array([centre / 1000, y / 1000, 0.0]), np.array([0.0, 1.0, 0.0]),
                                  np.array([1.0, 0.0, 0.0]), 0.00025, 0.015)
             self.memory.add(bead_id, 0, geom, (self.x, self.surface(centre + self.x)))
-            self.g.on_slice({"ok": True, "layer": 0, "x_mm": centre, "y_mm": y, "z_mm": H,
-                             "top_z_mm": None, "bead_id": bead_id, "type": "slice",
-                             "area_mm2": AREA * area_scale, "own_area_mm2": AREA * area_scale,
-                             "target_width_mm": W, "width_mm": W * k, "turn_deg": 0.0,
-                             "s_mm": y, "to_end_mm": 40.0 - y, "base_step_mm": 0.0})
         self.g.end_bead()
         self.memory.close(bead_id)
         return scales
@@ -159,7 +153,7 @@ def test_pitch_errors_within_the_dead_band_are_left_alone() -> None:
     p = FillParams()
     assert fill_scale(5.8, 5.0, 0.0, W, H, AREA, p) == 1.0  # 0.8 mm < 15 % of 6 mm
     assert fill_scale(6.0, 5.0, 0.0, W, H, AREA, p) == pytest.approx(1.0 + H * 1.0 / AREA)
-    ref = PitchReference(0.6)
+    ref = PitchReference()
     for pitch in (5.0, 6.5, 6.5, 5.2, 3.0):
-        ref.learn(pitch)
+        ref.learn(pitch, 0.6)
     assert ref.pitch_mm == pytest.approx(5.1)  # 6.5 and 3.0 were defects

@@ -65,8 +65,7 @@ class SurfaceMemory:
         """mm^2 this slice's bead added between its edges and `reach_mm` beyond them (where it
         flowed over the neighbour's flank, past the groove its segment ends in), or None when
         no earlier bead of the layer was measured here (the profiler's own area stands)."""
-        before = self._before.get(layer)
-        if before is None:
+        if layer not in self._before:
             return None
         x, z = (np.asarray(a, float) for a in section)
         inside = (x >= edges_mm[0] - reach_mm) & (x <= edges_mm[1] + reach_mm)
@@ -74,8 +73,8 @@ class SurfaceMemory:
             return None
         x, z = x[inside], z[inside]
         xy, _ = section_world(geometry, x, z)
-        d, zb = before.nearest_many(xy)
-        hit = d <= MATCH_MM
+        zb = self.before_at(layer, xy)
+        hit = np.isfinite(zb)
         # the earlier frames must have seen both sides of where this bead lies; held across
         # it from one side only, the surface before would be a guess
         if hit.sum() < 2 or x[hit].min() > edges_mm[0] or x[hit].max() < edges_mm[1]:

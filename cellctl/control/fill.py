@@ -73,7 +73,6 @@ def neighbour_crest(u: np.ndarray, before: np.ndarray, width: float, height: flo
 class PitchReference:
     """The planned pitch, as the beads laid so far show it (or as configured)."""
 
-    dead_band_mm: float
     configured_mm: float | None = None
     _beads: list[float] = field(default_factory=list)  # per-bead median pitches, plan-like
 
@@ -83,10 +82,11 @@ class PitchReference:
             return self.configured_mm
         return float(np.median(self._beads)) if self._beads else None
 
-    def learn(self, bead_pitch_mm: float) -> None:
-        """A finished bead's median pitch: plan-like (refines the reference) or a defect."""
+    def learn(self, bead_pitch_mm: float, dead_band_mm: float) -> None:
+        """A finished bead's median pitch: plan-like, within `dead_band_mm` of the reference
+        (refines it), or a defect."""
         ref = self.pitch_mm
-        if ref is None or abs(bead_pitch_mm - ref) <= self.dead_band_mm:
+        if ref is None or abs(bead_pitch_mm - ref) <= dead_band_mm:
             self._beads.append(bead_pitch_mm)
 
 

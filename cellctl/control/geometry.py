@@ -54,6 +54,7 @@ class _Bead:
 
     bead_id: int
     layer: int
+    target_width: float
     target_area: float
     pitches: list[float] = field(default_factory=list)
     factors: list[float] = field(default_factory=list)  # the fill factors it was laid with
@@ -70,7 +71,7 @@ class GeometryCorrection:
     target_width_mm: float = 1.0
     target_height_mm: float = 1.0
     laying: bool = False
-    fill_scale: float = 1.0  # the fill correction in force (status, tests)
+    fill_factor: float = 1.0  # the fill correction in force
     pitch: PitchReference | None = None
     # what the fill correction laid the previous bead of the layer with beyond its target
     neighbour_excess_mm2: float = 0.0
@@ -82,7 +83,7 @@ class GeometryCorrection:
 
     def __post_init__(self) -> None:
         if self.params.fill is not None and self.pitch is None:
-            self.pitch = PitchReference(0.0, self.params.fill.pitch_mm)
+            self.pitch = PitchReference(self.params.fill.pitch_mm)
 
     def start_bead(self, bead_id: int, layer: int, target_width_mm: float,
                    target_height_mm: float) -> None:
@@ -91,23 +92,24 @@ class GeometryCorrection:
         self.target_width_mm = target_width_mm
         self.target_height_mm = target_height_mm
         self.laying = True
-        self.fill_scale, self._fill_at = 1.0, None
-        self._bead = _Bead(bead_id, layer, target_section_mm2(target_width_mm, target_height_mm))
-        if self.pitch is not None and self.params.fill is not None:
-            self.pitch.dead_band_mm = self.params.fill.dead_band * target_width_mm
+        self.fill_factor, self._fill_at = 1.0, None
+        self._bead = _Bead(bead_id, layer, target_width_mm,
+                           target_section_mm2(target_width_mm, target_height_mm))
 
     def end_bead(self) -> None:
         self.laying = False
-        self.fill_scale, self._fill_at = 1.0, None
+        self.fill_factor, self._fill_at = 1.0, None
 
     def _finish_bead(self, next_layer: int) -> None:
-        """The bead before this one: its pitch for the reference, its area for its neighbour."""
+        """The bead before this one: its pitch for the reference, the fill it was given for
+        the bead beside it."""
         bead, self._bead = self._bead, None
         self.neighbour_excess_mm2 = 0.0
         if bead is None or bead.layer != next_layer:
             return
-        if bead.pitches and self.pitch is not None:
-            self.pitch.learn(float(np.median(bead.pitches)))
+        fill = self.params.fill
+        if bead.pitches and self.pitch is not None and fill is not None:
+            self.pitch.learn(float(np.median(bead.pitches)), fill.dead_band * bead.target_width)
         if bead.factors:
             self.neighbour_excess_mm2 = (float(np.median(bead.factors)) - 1.0) * bead.target_area
 
@@ -139,7 +141,7 @@ class GeometryCorrection:
             return 1.0
         if self._fill_at is not None and np.hypot(at.x - self._fill_at[0],
                                                   at.y - self._fill_at[1]) < REFRESH_MM:
-            return self.fill_scale
+            return self.fill_factor
         self._fill_at = (at.x, at.y)
         w, h = self.target_width_mm, self.target_height_mm
         if bead.start_xy is None:
@@ -153,7 +155,7 @@ class GeometryCorrection:
         xy = np.array([at.x, at.y]) + np.outer(u, across)
         before = surface.before_at(self.current_layer, xy) - (at.z - h)  # over the base
         crest = neighbour_crest(u, before, w, h)
-        self.fill_scale = 1.0
+        self.fill_factor = 1.0
         if crest is None:
             return 1.0
         bead.pitches.append(crest)
@@ -165,17 +167,17 @@ class GeometryCorrection:
         steady = len(recent) == CREST_WINDOW and max(recent) - min(recent) <= fill.dead_band * w
         planned = self.pitch.pitch_mm if self.pitch is not None else None
         if planned is not None and steady:
-            self.fill_scale = fill_scale(crest, planned, self.neighbour_excess_mm2, w, h,
+            self.fill_factor = fill_scale(crest, planned, self.neighbour_excess_mm2, w, h,
                                          bead.target_area, fill)
-        bead.factors.append(self.fill_scale)
-        if abs(self.fill_scale - self._recorded) >= RECORD_STEP:
-            self._recorded = self.fill_scale
+        bead.factors.append(self.fill_factor)
+        if abs(self.fill_factor - self._recorded) >= RECORD_STEP:
+            self._recorded = self.fill_factor
             self.corrections.append((
-                "fill", self.fill_scale,
-                f"bead {bead.bead_id}: section x{self.fill_scale:.3f}; neighbour crest "
+                "fill", self.fill_factor,
+                f"bead {bead.bead_id}: section x{self.fill_factor:.3f}; neighbour crest "
                 f"{crest:.2f} mm away, planned pitch {planned:.2f} mm, neighbour laid "
                 f"{self.neighbour_excess_mm2:+.2f} mm^2 beyond its target"))
-        return self.fill_scale
+        return self.fill_factor
 
 
 def geometry_correction(settings: Settings) -> GeometryCorrection:

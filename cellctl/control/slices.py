@@ -69,7 +69,7 @@ def nozzle_ahead(buffer: PoseBuffer, seconds: float) -> Ahead | None:
     if len(t) >= 2 and t[-1] > t[0]:
         v = (pos[-1] - pos[0]) / (t[-1] - t[0])
         p = pos[-1] + v * seconds
-        n = float(math.hypot(v[0], v[1]))
+        n = math.hypot(v[0], v[1])
         heading = (float(v[0] / n), float(v[1] / n)) if n > 1e-6 else (0.0, 0.0)
         return Ahead(float(p[0]), float(p[1]), float(p[2]), heading)
     p = latest.position
