@@ -7,7 +7,7 @@ copies a finished frame. So the scene's height map lives in shared memory, paint
 simulation where it runs, and a worker process renders it and applies the sensor model into
 a second shared buffer. A frame is one small message each way over a pipe; painting and
 rendering still alternate (the camera thread waits for the worker), so the worker never sees
-a half-painted map.
+a half-painted map. The worker runs at idle priority (`give_way`).
 """
 
 from __future__ import annotations
@@ -91,6 +91,7 @@ class RenderWorker:
 def _serve(conn: Connection, spec: dict[str, Any]) -> None:
     """The worker: render requests until None (its views of the shared buffers are gone by
     the time they are closed)."""
+    give_way()
     camera = CameraSection.model_validate(spec["camera"])
     name, shape, origin, resolution = spec["hm"]
     hm_shm, out_shm = SharedMemory(name=name), SharedMemory(name=spec["out"])
@@ -103,6 +104,20 @@ def _serve(conn: Connection, spec: dict[str, Any]) -> None:
         hm_shm.close()
         out_shm.close()
         conn.close()
+
+
+def give_way() -> None:
+    """Run only on CPU time nothing else wants (SCHED_IDLE; else the lowest nice). The
+    rendering stands in for what a real camera does in its own silicon: on a cell PC it is
+    not there at all, so here it must not take a core from the daemon, nor from the fake
+    valve whose answers the daemon's latency includes (benchmarks/daemon_latency.py)."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        with contextlib.suppress(OSError):
+            os.nice(19)
 
 
 def _render_loop(conn: Connection, camera: CameraSection, hm: HeightMap,

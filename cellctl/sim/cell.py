@@ -15,10 +15,8 @@ a dropped robot link, a camera that stalls, a valve that stops answering.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import math
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,13 +27,11 @@ import numpy as np
 from cellctl.config.schema import Settings
 from cellctl.faults import FaultLog
 from cellctl.link.jobs import Job, load_job
-from cellctl.link.motion import plan_job
+from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
-from cellctl.service.daemon import CellDaemon, StartupError
-from cellctl.sim.closed_loop import target_area
-from cellctl.sim.peers import PeerThread
-from cellctl.sim.process import ProcessSim, clog, drift
-from cellctl.sim.scene import TrajectoryScene
+from cellctl.service.daemon import CellDaemon
+from cellctl.sim.cell_process import CellPeers
+from cellctl.sim.process import BeadRecord, clog, drift
 from cellctl.store import RunStore
 
 log = get_logger("cellctl.simulate")
@@ -55,9 +51,6 @@ SCENARIOS: dict[str, str] = {
 PITCH_MM = 7.0
 RECOVERY_S = 1.0  # the issue's clog target: back within 0.2 mm in <= 1 s
 CLOG_S = 2.0
-# the process's time step: 0.1 mm of travel at 25 mm/s, finer than the 0.5 mm the score
-# samples; shorter steps only load the peers' thread, which shares the GIL with the daemon
-PROCESS_STEP_S = 0.004
 
 
 def cell_job(pitch_error_mm: float = 0.0) -> Job:
@@ -137,171 +130,101 @@ def scaled_for(settings: Settings, time_scale: float) -> Settings:
                                         "rate_hz": c.rate_hz * time_scale})})
 
 
-async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
-                   db_path: str | Path | None = None, progress=None,
-                   time_scale: float = 1.0) -> CellResult:
-    """Run one scenario through the simulated cell; returns the summary's numbers.
-    `time_scale` > 1 runs it faster than real time (`scaled_for`)."""
-    from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
-    from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
-    from devices.fake_valve import FakeValve
-    from devices.modbus import ModbusActuator
-
+def scenario_trajectory(scenario: str) -> Trajectory:
+    """The job a scenario runs, planned."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; allowed: {', '.join(SCENARIOS)}")
-    wall0 = time.monotonic()
     job = (load_job(Path(__file__).resolve().parents[2] / "config/jobs/corners_and_curve.yaml")
            if scenario == "speed-ramp" else cell_job(1.5 if scenario == "underfill" else 0.0))
-    traj = plan_job(job)
+    return plan_job(job)
+
+
+def disturbances_for(scenario: str, traj: Trajectory) -> tuple[tuple, tuple[float, ...]]:
+    """The process's gain disturbances in a scenario, and the job times at which they step
+    (a clog's onset and clearing: the settled score leaves a recovery after each out)."""
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
-    if not closed_loop:
-        settings = settings.model_copy(update={
-            "control": settings.control.model_copy(update={"enabled": False})})
-    # the camera renders in a worker process, as a real one does its work in the device: the
-    # daemon's process carries only the daemon (devices/render_worker.py)
-    cam = settings.camera
-    settings = settings.model_copy(update={"camera": cam.model_copy(update={
-        "fake": cam.fake.model_copy(update={"render_process": True})})})
-
-    # the valve: a real Modbus TCP server on loopback, written through the real driver; it,
-    # the robot and the process run on their own loop (sim/peers.py)
-    peers = PeerThread()
-    act_cfg = settings.actuator.model_copy(update={"driver": "modbus-tcp", "host": "127.0.0.1"})
-    valve = FakeValve(act_cfg, port=0)
-    try:
-        await peers.call(valve.start())
-    except BaseException:
-        peers.close()
-        raise
-    actuator = ModbusActuator(act_cfg.model_copy(update={"port": valve.port}))
-
-    b0 = traj.beads[0]
-    gain = target_area(b0) * b0.speed_mm_s / b0.nominal_flow
-    disturbances, edges = (), ()
     if scenario == "flow-drift":
-        disturbances = (drift(0.3, t0, t1 - t0),)
-    elif scenario == "clog":
+        return (drift(0.3, t0, t1 - t0),), ()
+    if scenario == "clog":
         t_clog = t0 + (t1 - t0) / 3
-        disturbances, edges = (clog(0.5, t_clog, CLOG_S),), (t_clog, t_clog + CLOG_S)
+        return (clog(0.5, t_clog, CLOG_S),), (t_clog, t_clog + CLOG_S)
+    return (), ()
+
+
+async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
+                   db_path: str | Path | None = None, progress=None,
+                   time_scale: float = 1.0, peer_cpus: set[int] | None = None) -> CellResult:
+    """Run one scenario through the simulated cell; returns the summary's numbers.
+    `time_scale` > 1 runs it faster than real time (`scaled_for`).
+
+    The daemon runs here; the robot, the valve, the process and the camera run in a process
+    of their own (sim/cell_process.py), as other machines do in a real cell, on `peer_cpus`
+    if given (benchmarks/daemon_latency.py leaves the daemon a core)."""
+    from devices.modbus import ModbusActuator
+
+    wall0 = time.monotonic()
+    traj = scenario_trajectory(scenario)
     if not 0.25 <= time_scale <= 4.0:
         raise ValueError(f"time_scale {time_scale:g} is outside 0.25..4 (at more than 4x the "
                          f"camera sees too few frames per mark)")
-    process = ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
-                         aspect=b0.width_mm / b0.height_mm, disturbances=disturbances,
-                         max_area_mm2=2.0 * target_area(b0))
-    scene = TrajectoryScene(traj, raster_mm=settings.camera.fake.raster_mm,
-                            margin_mm=footprint_margin_mm(settings.camera),
-                            bead_size=process.bead_size)
-    store = RunStore(db_path or settings.store.path, cell=settings.cell.name,
-                     settings=settings.model_dump(mode="json", by_alias=True),
-                     durable=settings.store.durable, note=f"cellctl simulate {scenario}")
-    robot: FakeIRC5 | None = None
-    camera = FakeDepthCamera(settings.camera, scene,
-                             lambda now: robot.program_time(now) if robot else t0)
-    speeds = {b.id: b.speed_mm_s * time_scale for b in traj.beads}  # as the daemon sees them
-    daemon = CellDaemon(scaled_for(settings, time_scale), camera=camera, actuator=actuator,
-                        store=store,
-                        faults=FaultLog(), robot_port=0, keep_results=True,
-                        bead_speed=lambda msg: speeds[msg.bead_id])
+    if not closed_loop:
+        settings = settings.model_copy(update={
+            "control": settings.control.model_copy(update={"enabled": False})})
+    # the valve: a real Modbus TCP server on loopback, written through the real driver; the
+    # camera renders in a worker process of the cell's, as a real one does in the device
+    cam = settings.camera
+    settings = settings.model_copy(update={
+        "camera": cam.model_copy(update={"fake": cam.fake.model_copy(update={
+            "render_process": True})}),
+        "actuator": settings.actuator.model_copy(update={"driver": "modbus-tcp",
+                                                          "host": "127.0.0.1"})})
+    peers = CellPeers(settings, scenario, time_scale=time_scale, cpus=peer_cpus)
     try:
-        await daemon.start()
-    except StartupError:
-        await peers.call(valve.close())
-        peers.close()
-        raise
-    robot_faults = ("drop",) if scenario == "robot-disconnect" else ()
-    fault_at = (_fault_time(traj) - t0) / (t1 - t0)
-    robot = FakeIRC5(traj, FakeRobotConfig(host="127.0.0.1", port=daemon.link.port,
-                                           faults=robot_faults, fault_at=fault_at,
-                                           time_scale=time_scale))
-    stop = asyncio.Event()
-    peers_stop = threading.Event()
-    robot_run = asyncio.wrap_future(peers.submit(robot.run()))
-    watch = ValveWatch(settings.actuator.safe_value)
-    peer_tasks = [peers.submit(_process(process, traj, robot, valve, peers_stop, watch)),
-                  peers.submit(_inject(scenario, camera, valve, robot, traj, peers_stop,
-                                       time_scale))]
-    daemon_run = asyncio.create_task(daemon.run(stop), name="daemon")
-    try:
-        while not robot_run.done():
-            await asyncio.sleep(0.25)
-            if progress is not None:
-                progress(min(max((robot.program_time(time.monotonic()) - t0) / (t1 - t0), 0.0), 1.0))
-        await asyncio.sleep(0.5)  # the last marks after the job's end
+        outcome = await _run_cell(settings, scenario, traj, peers, db_path, progress,
+                                  time_scale, ModbusActuator)
     finally:
-        stop.set()
-        peers_stop.set()
-        with contextlib.suppress(asyncio.CancelledError):
-            await daemon_run
-        await daemon.shutdown()
-        for fut in peer_tasks:
-            with contextlib.suppress(asyncio.CancelledError, concurrent.futures.CancelledError):
-                await asyncio.wrap_future(fut)
-        if not robot_run.done():
-            robot_run.cancel()
-        with contextlib.suppress(asyncio.CancelledError, concurrent.futures.CancelledError):
-            await robot_run
-        await peers.call(valve.close())
         peers.close()
-    result = _score(scenario, closed_loop, traj, process, daemon, store, wall0)
-    result.safe_while_laying_s = watch.safe_while_laying_s
-    result.width_rms_settled_mm = _settled_rms(traj, process, edges)
+    daemon, store, outcome = outcome
+    result = _score(scenario, closed_loop, traj, outcome.beads, daemon, store, wall0)
+    result.safe_while_laying_s = outcome.safe_while_laying_s
+    result.width_rms_settled_mm = _settled_rms(traj, outcome.beads,
+                                               disturbances_for(scenario, traj)[1])
     return result
 
 
-@dataclass
-class ValveWatch:
-    """How long the valve held its safe value while the tool was laying a bead."""
-
-    safe_value: float
-    safe_while_laying_s: float = 0.0
-
-
-async def _process(process: ProcessSim, traj, robot, valve, stop: threading.Event,
-                   watch: ValveWatch) -> None:
-    """The deposition, stepped in the trajectory's time from the valve's real setpoint."""
-    last = None
-    while not stop.is_set():
-        tau = robot.program_time(time.monotonic())
-        if last is not None and tau > last:
-            u = valve.setpoint
-            process.step_along(traj, tau, tau - last, u)
-            if abs(u - watch.safe_value) < 1e-9 and traj.bead_at(tau)[0] is not None:
-                watch.safe_while_laying_s += tau - last
-        last = tau
-        await asyncio.sleep(PROCESS_STEP_S)
-
-
-def _fault_time(traj) -> float:
-    """When a scenario's fault strikes, in the job's time: a little under half way through,
-    half a second into the bead laid then. A fault must fall on a bead: a camera stall
-    across a bead's start would be hidden by it (a new bead is a fresh chance to be seen), a
-    link lost during travel costs no flow."""
-    t0, t1 = float(traj.t[0]), float(traj.t[-1])
-    starts = [float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads))]
-    at = t0 + 0.45 * (t1 - t0)
-    later = [t for t in starts if t >= at]
-    return later[0] + 0.5 if later else at  # a one-bead job: just under half way along it
+async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: CellPeers,
+                    db_path, progress, time_scale: float, actuator_class):
+    """The daemon against the cell's process, from start-up to the cell's outcome."""
+    await peers.start()
+    assert peers.camera is not None and peers.valve_port is not None
+    actuator = actuator_class(settings.actuator.model_copy(update={"port": peers.valve_port}))
+    store = RunStore(db_path or settings.store.path, cell=settings.cell.name,
+                     settings=settings.model_dump(mode="json", by_alias=True),
+                     durable=settings.store.durable, note=f"cellctl simulate {scenario}")
+    speeds = {b.id: b.speed_mm_s * time_scale for b in traj.beads}  # as the daemon sees them
+    daemon = CellDaemon(scaled_for(settings, time_scale), camera=peers.camera,
+                        actuator=actuator, store=store, faults=FaultLog(), robot_port=0,
+                        keep_results=True, bead_speed=lambda msg: speeds[msg.bead_id])
+    await daemon.start()  # a StartupError: the caller closes the cell
+    peers.start_robot(daemon.link.port)
+    stop = asyncio.Event()
+    daemon_run = asyncio.create_task(daemon.run(stop), name="daemon")
+    try:
+        while not peers.robot_done():
+            await asyncio.sleep(0.25)
+            if progress is not None:
+                progress(peers.progress)
+        await asyncio.sleep(0.5)  # the last marks after the job's end
+    finally:
+        stop.set()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon_run
+        await daemon.shutdown()
+    return daemon, store, await peers.finish()
 
 
-async def _inject(scenario: str, camera, valve, robot, traj, stop: threading.Event,
-                  time_scale: float) -> None:
-    """The camera's or the valve's fault, at `_fault_time`."""
-    if scenario not in ("camera-dropout", "modbus-timeout"):
-        return
-    at = _fault_time(traj)
-    while not stop.is_set() and robot.program_time(time.monotonic()) < at:
-        await asyncio.sleep(0.05)
-    if stop.is_set():
-        return
-    if scenario == "camera-dropout":
-        camera.inject("stall", 1.5 / time_scale)  # 1.5 s of the job
-    else:
-        valve.inject("silent", times=20)
-    log.info("scenario_fault", scenario=scenario)
-
-
-def _settled_rms(traj, process: ProcessSim, edges: tuple[float, ...]) -> float:
+def _settled_rms(traj: Trajectory, beads: dict[int, BeadRecord],
+                 edges: tuple[float, ...]) -> float:
     """Width RMS error over the beads laid while a disturbance acted (all beads if none), a
     bead width in from each end, leaving out what was laid within RECOVERY_S after each of
     its edges: what the flow loop holds once it has recovered. The layer above is left out:
@@ -310,7 +233,7 @@ def _settled_rms(traj, process: ProcessSim, edges: tuple[float, ...]) -> float:
     errs = []
     span = (edges[0], edges[-1] + RECOVERY_S) if edges else None
     for bead in traj.beads:
-        rec = process.beads.get(bead.id)
+        rec = beads.get(bead.id)
         if rec is None or len(rec.s) < 2:
             continue
         a = rec.arrays()
@@ -326,11 +249,11 @@ def _settled_rms(traj, process: ProcessSim, edges: tuple[float, ...]) -> float:
     return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
 
 
-def _score(scenario, closed_loop, traj, process, daemon: CellDaemon, store,
-           wall0) -> CellResult:
+def _score(scenario: str, closed_loop: bool, traj: Trajectory, beads: dict[int, BeadRecord],
+           daemon: CellDaemon, store: RunStore, wall0: float) -> CellResult:
     errs_w, errs_h = [], []
     for bead in traj.beads:
-        rec = process.beads.get(bead.id)
+        rec = beads.get(bead.id)
         if rec is None or len(rec.s) < 2:
             continue
         s = np.arange(bead.width_mm, rec.s[-1] - bead.width_mm, 0.5)

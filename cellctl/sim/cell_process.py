@@ -1,0 +1,337 @@
+"""The simulated cell's other machines in a process of their own: the fake IRC5, the fake
+valve, the process that lays the beads, and the fake camera that sees them.
+
+In a real cell the robot controller, the valve and the camera are other computers; the
+daemon's process carries only the daemon. Run in the daemon's process, the simulation shared
+its GIL and its two cores: the valve's answer to a write waited for the scene's painting, the
+profiler was preempted by the process model, and the daemon's latency measured the
+simulation (docs/service.md). So the cell runs here, spawned, and meets the daemon only where
+a real cell does: TCP to the robot link, Modbus TCP to the valve, and finished depth frames
+(devices/frame_ring.py; the frames are rendered in a further worker, devices/render_worker.py,
+so the valve here answers at once).
+
+`CellPeers` is the daemon's side: spawn it, `await start()` (the valve's port and the camera
+are then known), `start_robot(port)` once the daemon listens, poll `robot_done`, and `finish`
+for what was laid (the truth the run is scored against).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import multiprocessing as mp
+import os
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+from cellctl.config.schema import Settings
+from cellctl.link.motion import Trajectory
+from cellctl.log import configure_logging, get_logger
+from cellctl.sim.process import BeadRecord, ProcessSim
+from devices.frame_ring import FrameRing, RingCamera, RingWriter
+
+log = get_logger("cellctl.simulate")
+
+START_TIMEOUT_S = 90.0  # two spawned interpreters importing numpy, OpenCV, pymodbus
+FINISH_TIMEOUT_S = 30.0
+# the process's time step: 0.1 mm of travel at 25 mm/s, finer than the 0.5 mm the score
+# samples
+PROCESS_STEP_S = 0.004
+
+
+class CellProcessError(RuntimeError):
+    """The simulated cell's process failed to start or to answer; the message says which."""
+
+
+@dataclass
+class CellOutcome:
+    """What the process laid, and how long the valve held the safe value while laying."""
+
+    beads: dict[int, BeadRecord]
+    safe_while_laying_s: float
+
+
+class CellPeers:
+    """The simulated cell's process, seen from the daemon's. See the module docstring."""
+
+    def __init__(self, settings: Settings, scenario: str, *, time_scale: float = 1.0,
+                 cpus: set[int] | None = None) -> None:
+        """`cpus`: the CPUs the cell's processes may use (None: any), so that a benchmark
+        can leave the daemon a core of its own, as a cell PC does (the robot, the valve and
+        the camera are other machines there)."""
+        if cpus is not None and not (cpus and cpus <= set(range(os.cpu_count() or 1))):
+            raise ValueError(f"cpus {sorted(cpus)}: allowed a non-empty set of this machine's "
+                             f"CPUs 0..{(os.cpu_count() or 1) - 1}")
+        cam = settings.camera
+        self._ring = FrameRing((cam.height, cam.width))
+        ctx = mp.get_context("spawn")  # not fork: the daemon's process has threads
+        self._ctl, ctl_child = ctx.Pipe()
+        self._frames, frames_child = ctx.Pipe()
+        self._progress = ctx.Value("d", 0.0, lock=False)
+        spec = {"settings": settings.model_dump(mode="json", by_alias=True),
+                "scenario": scenario, "time_scale": time_scale, "ring": self._ring.name,
+                "cpus": None if cpus is None else sorted(cpus)}
+        # not a daemonic process: it starts the camera's render worker; `close` ends it
+        self._proc = ctx.Process(target=_serve, args=(ctl_child, frames_child, self._progress,
+                                                      spec), name="sim-cell")
+        self._proc.start()
+        ctl_child.close()
+        frames_child.close()
+        self.valve_port: int | None = None
+        self.camera: RingCamera | None = None
+        self._robot_done = False
+        self.exitcode: int | None = None  # the process's, once closed
+
+    async def start(self) -> None:
+        """Wait for the valve to listen and the camera to be ready."""
+        reply = await self._receive(START_TIMEOUT_S, "start")
+        _, self.valve_port, info = reply
+        self.camera = RingCamera(info, self._ring, self._frames)
+
+    def start_robot(self, port: int) -> None:
+        """The robot starts the job, calling the daemon's link on `port`."""
+        self._ctl.send(("robot", port))
+
+    @property
+    def progress(self) -> float:
+        """How far through the job the program is, 0..1."""
+        return float(self._progress.value)
+
+    def robot_done(self) -> bool:
+        """True once the robot has run the job through."""
+        if not self._robot_done and self._ctl.poll(0):
+            message = self._ctl.recv()
+            if message[0] == "error":
+                raise CellProcessError(f"the simulated cell failed: {message[1]}")
+            self._robot_done = message[0] == "robot_done"
+        if not self._robot_done and not self._proc.is_alive():
+            raise CellProcessError(f"the simulated cell's process died (exit code "
+                                   f"{self._proc.exitcode}); its error is on stderr")
+        return self._robot_done
+
+    async def finish(self) -> CellOutcome:
+        """Stop the peers (the valve last: the daemon has written its safe value by now) and
+        return what was laid."""
+        self._ctl.send(("stop",))
+        while True:
+            reply = await self._receive(FINISH_TIMEOUT_S, "finish")
+            if reply[0] == "result":
+                return CellOutcome(reply[1], reply[2])
+
+    async def _receive(self, timeout_s: float, what: str) -> tuple:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._ctl.poll(0):
+                try:
+                    message = self._ctl.recv()
+                except EOFError:
+                    break
+                if message[0] == "error":
+                    raise CellProcessError(f"the simulated cell failed to {what}: {message[1]}")
+                if message[0] == "robot_done":
+                    self._robot_done = True
+                    continue
+                return message
+            if not self._proc.is_alive():
+                break
+            await asyncio.sleep(0.01)
+        raise CellProcessError(f"the simulated cell's process did not {what} within "
+                               f"{timeout_s:g} s (exit code {self._proc.exitcode}; its error "
+                               f"is on stderr)")
+
+    def close(self) -> None:
+        """End the process (killed if it will not stop) and free the pipes and the ring."""
+        if self._proc.is_alive():
+            with contextlib.suppress(OSError):
+                self._ctl.send(("stop",))
+            self._proc.join(10.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(5.0)
+        self.exitcode = self._proc.exitcode
+        self._proc.close()
+        self._ctl.close()
+        self._frames.close()
+        self._ring.close()
+
+
+# --- the cell's side -------------------------------------------------------------------------
+
+def _serve(ctl: Connection, frames: Connection, progress, spec: dict[str, Any]) -> None:
+    if spec["cpus"]:  # before any thread: they, and the render worker, inherit it
+        os.sched_setaffinity(0, spec["cpus"])
+    settings = Settings.model_validate(spec["settings"])
+    configure_logging(settings.logging.format, settings.logging.level)
+    ring = FrameRing((settings.camera.height, settings.camera.width), name=spec["ring"])
+    try:
+        asyncio.run(_cell(ctl, frames, progress, settings, spec["scenario"],
+                          spec["time_scale"], ring))
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass  # the daemon's side went away
+    except Exception as exc:
+        with contextlib.suppress(OSError):
+            ctl.send(("error", f"{type(exc).__name__}: {exc}"))
+        raise
+    finally:
+        ring.close()
+        ctl.close()
+        frames.close()
+
+
+@dataclass
+class ValveWatch:
+    """How long the valve held its safe value while the tool was laying a bead."""
+
+    safe_value: float
+    safe_while_laying_s: float = 0.0
+
+
+async def _cell(ctl: Connection, frames: Connection, progress, settings: Settings,
+                scenario: str, time_scale: float, ring: FrameRing) -> None:
+    from cellctl.sim.cell import disturbances_for, scenario_trajectory
+    from cellctl.sim.closed_loop import target_area
+    from cellctl.sim.scene import TrajectoryScene
+    from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
+    from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
+    from devices.fake_valve import FakeValve
+
+    traj = scenario_trajectory(scenario)
+    t0, t1 = float(traj.t[0]), float(traj.t[-1])
+    valve = FakeValve(settings.actuator, port=0)
+    await valve.start()
+    b0 = traj.beads[0]
+    gain = target_area(b0) * b0.speed_mm_s / b0.nominal_flow
+    process = ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
+                         aspect=b0.width_mm / b0.height_mm,
+                         disturbances=disturbances_for(scenario, traj)[0],
+                         max_area_mm2=2.0 * target_area(b0))
+    scene = TrajectoryScene(traj, raster_mm=settings.camera.fake.raster_mm,
+                            margin_mm=footprint_margin_mm(settings.camera),
+                            bead_size=process.bead_size)
+    robot: FakeIRC5 | None = None
+    camera = FakeDepthCamera(settings.camera, scene,
+                             lambda now: robot.program_time(now) if robot else t0)
+    streamer = _FrameStreamer(camera, RingWriter(ring, frames), settings.camera.read_timeout_s)
+    try:
+        await asyncio.to_thread(camera.start)
+        ctl.send(("ready", valve.port, camera.info))
+        streamer.start()
+        message = await asyncio.to_thread(ctl.recv)
+        if message[0] != "robot":  # stopped before a job (the daemon did not start)
+            ctl.send(("result", process.beads, 0.0))
+            return
+        robot = FakeIRC5(traj, FakeRobotConfig(
+            host="127.0.0.1", port=message[1],
+            faults=("drop",) if scenario == "robot-disconnect" else (),
+            fault_at=(fault_time(traj) - t0) / (t1 - t0), time_scale=time_scale))
+        stop = asyncio.Event()
+        watch = ValveWatch(settings.actuator.safe_value)
+        robot_run = asyncio.create_task(robot.run(), name="fake robot")
+        peers = [asyncio.create_task(_process(process, traj, robot, valve, stop, watch,
+                                              progress), name="process"),
+                 asyncio.create_task(_inject(scenario, camera, valve, robot, traj, stop,
+                                             time_scale), name="inject")]
+        told = asyncio.ensure_future(asyncio.to_thread(ctl.recv))
+        done, _ = await asyncio.wait({robot_run, told}, return_when=asyncio.FIRST_COMPLETED)
+        if robot_run in done:
+            robot_run.result()
+            ctl.send(("robot_done",))
+        await told  # ("stop",): the daemon has shut down
+        stop.set()
+        robot_run.cancel()
+        await asyncio.gather(robot_run, *peers, return_exceptions=True)
+        ctl.send(("result", process.beads, watch.safe_while_laying_s))
+    finally:
+        streamer.stop()
+        await asyncio.to_thread(camera.stop)
+        await valve.close()
+
+
+class _FrameStreamer:
+    """The camera's thread in the cell: once the daemon's side says start, every frame goes
+    into the ring; a dead stream is told, a stall just sends nothing."""
+
+    def __init__(self, camera, writer: RingWriter, read_timeout_s: float) -> None:
+        self.camera, self.writer = camera, writer
+        self.read_timeout_s = read_timeout_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sim-camera", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        from devices.camera import CameraError, CameraTimeout
+
+        conn = self.writer.conn
+        streaming = False
+        try:
+            while not self._stop.is_set():
+                if not streaming or conn.poll(0):
+                    if not conn.poll(0.05):
+                        continue
+                    streaming = conn.recv()[0] == "start"
+                    continue
+                try:
+                    self.writer.put(self.camera.read(self.read_timeout_s))
+                except CameraTimeout:
+                    continue
+                except CameraError as exc:
+                    self.writer.dead(str(exc))
+                    return
+        except (EOFError, OSError):
+            pass  # the daemon's side closed
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+
+async def _process(process: ProcessSim, traj: Trajectory, robot, valve, stop: asyncio.Event,
+                   watch: ValveWatch, progress) -> None:
+    """The deposition, stepped in the trajectory's time from the valve's real setpoint."""
+    t0, t1 = float(traj.t[0]), float(traj.t[-1])
+    last = None
+    while not stop.is_set():
+        tau = robot.program_time(time.monotonic())
+        progress.value = min(max((tau - t0) / (t1 - t0), 0.0), 1.0)
+        if last is not None and tau > last:
+            u = valve.setpoint
+            process.step_along(traj, tau, tau - last, u)
+            if abs(u - watch.safe_value) < 1e-9 and traj.bead_at(tau)[0] is not None:
+                watch.safe_while_laying_s += tau - last
+        last = tau
+        await asyncio.sleep(PROCESS_STEP_S)
+
+
+def fault_time(traj: Trajectory) -> float:
+    """When a scenario's fault strikes, in the job's time: a little under half way through,
+    half a second into the bead laid then. A fault must fall on a bead: a camera stall
+    across a bead's start would be hidden by it (a new bead is a fresh chance to be seen), a
+    link lost during travel costs no flow."""
+    t0, t1 = float(traj.t[0]), float(traj.t[-1])
+    starts = [float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads))]
+    at = t0 + 0.45 * (t1 - t0)
+    later = [t for t in starts if t >= at]
+    return later[0] + 0.5 if later else at  # a one-bead job: just under half way along it
+
+
+async def _inject(scenario: str, camera, valve, robot, traj: Trajectory, stop: asyncio.Event,
+                  time_scale: float) -> None:
+    """The camera's or the valve's fault, at `fault_time`."""
+    if scenario not in ("camera-dropout", "modbus-timeout"):
+        return
+    at = fault_time(traj)
+    while not stop.is_set() and robot.program_time(time.monotonic()) < at:
+        await asyncio.sleep(0.05)
+    if stop.is_set():
+        return
+    if scenario == "camera-dropout":
+        camera.inject("stall", 1.5 / time_scale)  # 1.5 s of the job
+    else:
+        valve.inject("silent", times=20)
+    log.info("scenario_fault", scenario=scenario)
