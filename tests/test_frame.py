@@ -11,6 +11,7 @@ from cellctl.profiler import PARABOLIC, ProfilerParams
 from cellctl.profiler.frame import crop_box, frame_slice_points, profile_frame, slice_geometry
 from cellctl.sim.beads import Bead, Surface
 from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, render_depth
+from devices.camera import CameraFrame
 
 W, H = 848, 480
 K = d405_intrinsics(W, H)
@@ -94,6 +95,23 @@ def test_uint16_and_float_depth(scale):
     assert d.dtype == (np.uint16 if scale else np.float32)
     metres = d.astype(np.float32) * np.float32(scale) if scale else d
     assert_bead(profile_frame(metres, K, T, PARAMS, shape=PARABOLIC))
+
+
+def test_raw_units_convert_only_the_crop_and_give_the_same_profile():
+    """The daemon hands the device's raw frame and its scale: the crop alone is converted,
+    exactly as CameraFrame.depth_m converts the whole frame, so the slice is the same."""
+    T = camera_looking_down(0.12)
+    raw = render_depth(bead_in_world(), K, T, W, H, depth_scale=1e-4, noise_mm=0.05,
+                       rng=np.random.default_rng(3))
+    raw[240, 400:420] = 0  # no depth there
+    metres = CameraFrame(raw, 1e-4, 0.0, 1, 0.0).depth_m()
+    a = profile_frame(metres, K, T, PARAMS, shape=PARABOLIC)
+    b = profile_frame(raw, K, T, PARAMS, shape=PARABOLIC, depth_scale_m=1e-4)
+    assert_bead(b)
+    assert b.to_dict() == a.to_dict()
+    pa = frame_slice_points(metres, K, T, PARAMS)
+    pb = frame_slice_points(raw, K, T, PARAMS, depth_scale_m=1e-4)
+    assert np.array_equal(pa[0], pb[0])
 
 
 def test_dropout_and_noise():

@@ -157,3 +157,20 @@ def test_pitch_errors_within_the_dead_band_are_left_alone() -> None:
     for pitch in (5.0, 6.5, 6.5, 5.2, 3.0):
         ref.learn(pitch, 0.6)
     assert ref.pitch_mm == pytest.approx(5.1)  # 6.5 and 3.0 were defects
+
+
+def test_a_step_that_must_write_at_once_keeps_the_fill_factor_last_read() -> None:
+    """The step a slice kicks does not read the neighbour again (that costs more than the
+    rest of the step): it keeps the factor last read, and the next tick reads afresh."""
+    row = Row()
+    row.lay(1, 0.0)
+    row.lay(2, 5.0)
+    row.g.start_bead(3, 0, W, H)
+    fresh = [row.g.scale_at(at(11.5, y)) for y in np.arange(2.0, 20.0, 0.6)]
+    assert fresh[-1] == pytest.approx(1.375, abs=0.03)  # beside the gap, read
+    row.g.fill_factor = 0.9  # as if the last reading had said so
+    assert row.g.scale_at(at(11.5, 20.6), refresh=False) == pytest.approx(0.9)
+    assert row.g.scale_at(at(11.5, 21.2)) == pytest.approx(1.375, abs=0.03)  # read again
+    row.g.end_bead()
+    row.g.start_bead(4, 0, W, H)  # a new bead has read nothing yet: it reads, kept or not
+    assert row.g.scale_at(at(16.5, 1.0), refresh=False) == 1.0

@@ -124,3 +124,28 @@ def test_jobs_layers_and_beads_are_opened_and_closed(tmp_path) -> None:
     assert db.execute("SELECT t_end FROM beads").fetchall() == [(3.0,)]
     assert db.execute("SELECT COUNT(DISTINCT job_id) FROM layers").fetchone()[0] == 1
     store.finish()
+
+
+def test_a_deferred_slice_is_committed_before_anything_that_refers_to_it(tmp_path) -> None:
+    """The daemon queues a slice (defer) so its commit overlaps the actuator write, and
+    commits before the next frame; a latency stamped first (a step that had nothing to
+    write finishes at once) commits the slice first, so it is never lost."""
+    db = tmp_path / "runs.sqlite"
+    store = RunStore(db, cell="test", settings={})
+    other = sqlite3.connect(db)
+    try:
+        def stored() -> list[tuple]:
+            return other.execute("SELECT idx, actuator_latency_ms FROM slices ORDER BY idx").fetchall()
+
+        store.add_slice(record(0), defer=True)
+        assert stored() == []  # queued, not yet in the database
+        store.commit_pending()
+        assert stored() == [(0, None)]
+        store.add_slice(record(1), defer=True)
+        store.set_actuator_latency(1, 1, 2.5)
+        assert stored() == [(0, None), (1, 2.5)]
+        store.add_slice(record(2), defer=True)
+        store.finish()  # the last queued slice goes in with the run's end
+        assert stored()[-1] == (2, None) and store.slices == 3
+    finally:
+        other.close()

@@ -27,9 +27,16 @@ def tool_camera_transform(translation_mm: list[float], rotation_deg: list[float]
 def world_tool_transform(position_mm: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
     """T_world_tool (4x4, metres) of a robot pose."""
     w, x, y, z = (float(v) for v in quat_wxyz)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-    T[:3, 3] = np.asarray(position_mm, dtype=np.float64) / 1000.0
+    n = w * w + x * x + y * y + z * z
+    if not n > 0.0:
+        raise ValueError(f"the pose's quaternion {list(quat_wxyz)} has no rotation (zero norm)")
+    s = 2.0 / n  # the unit quaternion's matrix, normalised on the way (as scipy's from_quat),
+    # written out: scipy's Rotation costs 0.1 ms a call, once per frame in the capture path
+    T = np.array([
+        [1.0 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w), position_mm[0] / 1000.0],
+        [s * (x * y + z * w), 1.0 - s * (x * x + z * z), s * (y * z - x * w), position_mm[1] / 1000.0],
+        [s * (x * z - y * w), s * (y * z + x * w), 1.0 - s * (x * x + y * y), position_mm[2] / 1000.0],
+        [0.0, 0.0, 0.0, 1.0]])
     return T
 
 

@@ -138,23 +138,22 @@ class CapturePipeline:
     def on_frame(self, frame: CameraFrame, now_pc_t: float) -> tuple[FrameVerdict, int]:
         """Offer a frame; returns the verdict and how many slices it measured."""
         verdict, captures = self.scheduler.offer(frame, now_pc_t)
-        if captures:
-            depth_m = frame.depth_m()
-            for cap in captures:
-                self._measure(cap, depth_m, now_pc_t)
+        for cap in captures:  # each converts only its crop of the raw frame
+            self._measure(cap, frame, now_pc_t)
         self._emit_gaps()
         return verdict, len(captures)
 
-    def _measure(self, cap: Capture, depth_m: np.ndarray, now_pc_t: float) -> None:
+    def _measure(self, cap: Capture, frame: CameraFrame, now_pc_t: float) -> None:
         state = self._beads.get(cap.mark.bead_id)
         if state is None:  # a bead whose BEAD_START this pipeline never saw
             state = self._beads.setdefault(cap.mark.bead_id, _BeadState(BeadInfo(
                 cap.mark.bead_id, cap.mark.layer, 0.0, 0.0)))
         hint = self._neighbour_hint(cap, state.info)
         geometry, substrate = self._on_layer_below(cap)
-        prof = profile_frame(depth_m, self.camera.K, cap.T_world_camera, self.settings.profiler,
-                             geometry=geometry, shape=state.shape, previous=state.previous,
-                             neighbour_hint_mm=hint, substrate_z_mm=substrate)
+        prof = profile_frame(frame.depth, self.camera.K, cap.T_world_camera,
+                             self.settings.profiler, geometry=geometry, shape=state.shape,
+                             previous=state.previous, neighbour_hint_mm=hint,
+                             substrate_z_mm=substrate, depth_scale_m=frame.depth_scale_m)
         if state.shape is None and self.settings.profiler.method == "fit":
             state.learner.observe(prof)
             state.shape = state.learner.shape()

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum, StrEnum
 
 import numpy as np
@@ -201,10 +201,12 @@ class CaptureScheduler:
         self.counters.frames += 1
         T = self.mount.world_camera(pose.position, pose.orientation)
         self.last_T_world_camera = T
-        speed = self.buffer.speed_at_robot(r)
         captures: list[Capture] = []
         for bead in list(self._open):
-            captures.extend(self._place(bead, frame, r, pose.position, T, speed, now_pc_t))
+            captures.extend(self._place(bead, frame, r, pose.position, T, now_pc_t))
+        if captures:  # a fit over the pose buffer: only for the frames that measure
+            speed = self.buffer.speed_at_robot(r)
+            captures = [replace(c, speed_mm_s=speed) for c in captures]
         self.counters.captures += len(captures)
         return FrameVerdict.USED, captures
 
@@ -230,7 +232,7 @@ class CaptureScheduler:
         return behind
 
     def _place(self, bead: _Open, frame: CameraFrame, r: float, nozzle: np.ndarray,
-               T: np.ndarray, speed: float | None, now: float) -> list[Capture]:
+               T: np.ndarray, now: float) -> list[Capture]:
         track, out, keep = bead.track, [], deque()
         for mark in bead.pending:
             behind = self._behind(track, mark, r, nozzle)
@@ -246,7 +248,7 @@ class CaptureScheduler:
             if slice_in_view(geom, self.camera.K, T, (self.camera.height, self.camera.width),
                              z_max):
                 to_end = track.length_mm - mark.s_mm if track.ended else None
-                out.append(Capture(mark, frame, geom, T, r, speed, behind, now - frame.pc_t,
+                out.append(Capture(mark, frame, geom, T, r, None, behind, now - frame.pc_t,
                                    to_end))
             else:
                 keep.append(mark)

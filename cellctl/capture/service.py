@@ -107,8 +107,8 @@ class CaptureService:
             self._sink(record)
         if self._keep:
             self.results.append(record)
-        if self.store is not None:
-            self.store.add_record(record)
+        if self.store is not None:  # a slice is committed after the step it caused (run)
+            self.store.add_record(record, defer=True)
         if self.recorder is not None:
             self.recorder.result(record)
         if record["type"] == "gap":
@@ -135,6 +135,11 @@ class CaptureService:
                 await self._process(frame)
                 if self.after_frame is not None:
                     await self.after_frame()
+                if self.store is not None:
+                    # the control step the slices kicked sends its write first; its commit
+                    # then overlaps the valve's answer, and still precedes the next frame
+                    await asyncio.sleep(0)
+                    self.store.commit_pending()
         finally:
             for task in (getter, stopper):
                 if task is not None and not task.done():
@@ -159,6 +164,8 @@ class CaptureService:
         """Stop the camera thread and the device; flush the recording."""
         if self.pipeline is not None:
             self.pipeline.finish()
+        if self.store is not None:
+            self.store.commit_pending()
         if self.pump is not None:
             await asyncio.to_thread(self.pump.stop)
         if self.recorder is not None:

@@ -122,8 +122,10 @@ class GeometryCorrection:
             self.heights.add(record["layer"], record["x_mm"], record["y_mm"],
                              record["z_mm"] - top)  # the nozzle path is the layer's top
 
-    def scale_at(self, at: Ahead) -> float:
-        """The factor on the target area where the material commanded now will land."""
+    def scale_at(self, at: Ahead, *, refresh: bool = True) -> float:
+        """The factor on the target area where the material commanded now will land.
+        `refresh=False` keeps the fill factor last read (a step that must write at once;
+        the next tick reads the neighbour again)."""
         p = self.params
         scale = 1.0
         if self.layer_to_layer and self.current_layer > 0:
@@ -131,7 +133,7 @@ class GeometryCorrection:
             if d is not None:
                 h = self.target_height_mm
                 scale *= max(h + p.learning_gain * d, 0.0) ** 2 / h**2
-        scale *= self._fill(at)
+        scale *= self._fill(at) if refresh or self._fill_at is None else self.fill_factor
         return min(max(scale, p.min_scale), p.max_scale)
 
     def _fill(self, at: Ahead) -> float:

@@ -174,11 +174,11 @@ class ControlLoop:
                 self.link_lost()
             elif up and not self.link_up:
                 self.link_back()
-        self._check_stale(now)
+        sample = self.speed()  # once a tick: a fit over the pose buffer
+        self._check_stale(now, sample)
         if self.safe_reason is not None:
             u = self.actuator.info.safe_value
         else:
-            sample = self.speed()
             v, a = sample if sample is not None else (0.0, 0.0)
             if self.area_scale_fn is not None:
                 self.controller.area_scale = self.area_scale_fn()
@@ -188,10 +188,9 @@ class ControlLoop:
             return await self._write(u, now)
         return False
 
-    def _check_stale(self, now: float) -> None:
+    def _check_stale(self, now: float, sample: tuple[float, float] | None) -> None:
         if not self.laying or self.safe_reason is not None:
             return
-        sample = self.speed()
         v = sample[0] if sample else 0.0
         since = self._last_slice_t if self._last_slice_t is not None else self._bead_start_t
         if since is None or v <= 1e-3:

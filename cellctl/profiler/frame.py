@@ -24,18 +24,26 @@ _MIN_DEPTH_M = 1e-6  # a corner closer than this to the camera plane counts as b
 
 
 def deproject(
-    depth_m: np.ndarray, K: np.ndarray, rows: slice = slice(None), cols: slice = slice(None)
+    depth_m: np.ndarray, K: np.ndarray, rows: slice = slice(None), cols: slice = slice(None),
+    depth_scale_m: float | None = None,
 ) -> np.ndarray:
     """Camera-frame points (N, 3) in metres of the valid pixels (finite, > 0) in the crop.
 
     Pinhole model: X = (u - cx) z / fx, Y = (v - cy) z / fy, Z = z, with u the column and v
-    the row index of the full image (the crop keeps full-image pixel coordinates).
+    the row index of the full image (the crop keeps full-image pixel coordinates). With
+    `depth_scale_m`, `depth_m` is the device's raw units (0 = no depth) and only the crop is
+    converted, exactly as `CameraFrame.depth_m` converts the whole frame: the live path
+    saves converting 400,000 pixels to profile 2,000.
     """
     d = depth_m[rows, cols]
     r0 = rows.start or 0
     c0 = cols.start or 0
-    valid = np.isfinite(d) & (d > 0)
-    z = d[valid].astype(np.float64)
+    if depth_scale_m is None:
+        valid = np.isfinite(d) & (d > 0)
+        z = d[valid].astype(np.float64)
+    else:
+        valid = d > 0
+        z = (d[valid].astype(np.float32) * np.float32(depth_scale_m)).astype(np.float64)
     # per-column / per-row ray slopes, masked like z: about twice as fast as nonzero + gather
     xr = (np.arange(c0, c0 + d.shape[1]) - K[0, 2]) / K[0, 0]
     yr = (np.arange(r0, r0 + d.shape[0]) - K[1, 2]) / K[1, 1]
@@ -224,6 +232,7 @@ def frame_slice_points(
     roi: np.ndarray | None = None,
     plane_correction: np.ndarray | None = None,
     geometry: SliceGeometry | None = None,
+    depth_scale_m: float | None = None,
 ) -> tuple[np.ndarray, float] | str:
     """The slice's surface points (N, 3) in the bead frame in mm, and the slice's y_mm.
 
@@ -232,7 +241,8 @@ def frame_slice_points(
     calibration) is applied before everything, so the slice also sits on the corrected z = 0.
     `geometry` (the capture scheduler's slice at a mark, any direction, any base height) is
     used as given instead of one derived from travel_dir/roi; bead-frame z is then measured
-    from its origin's height. A string return is the reason there are no points.
+    from its origin's height. With `depth_scale_m`, `depth_m` is raw device units
+    (`deproject`). A string return is the reason there are no points.
     """
     depth = np.asarray(depth_m)
     K = np.asarray(K, dtype=np.float64)
@@ -250,7 +260,7 @@ def frame_slice_points(
     if isinstance(box, str):
         return box
     rows, cols = box
-    pts = deproject(depth, K, rows, cols)
+    pts = deproject(depth, K, rows, cols, depth_scale_m)
     if pts.shape[0] == 0:
         return (f"no bead: no valid depth pixels in the slice's crop (rows {rows.start}:"
                 f"{rows.stop}, cols {cols.start}:{cols.stop})")
@@ -282,12 +292,14 @@ def profile_frame(
     previous: SliceProfile | None = None,
     neighbour_hint_mm: float | None = None,
     substrate_z_mm: float | None = None,
+    depth_scale_m: float | None = None,
 ) -> SliceProfile:
     """Profile the slice one depth frame sees. Never raises on data: a frame without a
     measurable bead (invalid depth, camera not looking at the substrate, slice outside the
     image) comes back with ok=False and the reason."""
     got = frame_slice_points(depth_m, K, T_world_camera, params, travel_dir=travel_dir,
-                             roi=roi, plane_correction=plane_correction, geometry=geometry)
+                             roi=roi, plane_correction=plane_correction, geometry=geometry,
+                             depth_scale_m=depth_scale_m)
     if isinstance(got, str):
         return failed(got, method=params.method)
     points, y_mm = got

@@ -145,12 +145,14 @@ class Feedback:
 
     def area_scale(self) -> float:
         """The geometry corrections' factor where the material commanded now will land: a
-        dead time and the led lag ahead of the nozzle."""
+        dead time and the led lag ahead of the nozzle. A step a slice kicked keeps the fill
+        factor last read (up to a tick old, 0.25 mm at 25 mm/s; it is re-read every 0.5 mm):
+        reading the neighbour costs more than the rest of the step."""
         loop = self.loop
         assert loop is not None
         p = loop.controller.params
         at = nozzle_ahead(self.buffer, p.dead_time_s + p.lag_s / p.advance)
-        return 1.0 if at is None else self.geometry.scale_at(at)
+        return 1.0 if at is None else self.geometry.scale_at(at, refresh=not self._waiting)
 
     # --- after the control step ----------------------------------------------------------------
 

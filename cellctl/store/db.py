@@ -168,15 +168,35 @@ class RunStore:
         self.slices = 0
         self.job_id: int | None = None  # the job in progress (JOB_START .. JOB_END)
         self.flow_cmd: float | None = None  # the setpoint in force, stored with each slice
+        self._pending: list[dict[str, Any]] = []  # slices added with defer=True, not committed
 
-    def add_slice(self, record: dict[str, Any]) -> None:
+    def add_slice(self, record: dict[str, Any], *, defer: bool = False) -> None:
+        """Commit a slice; with `defer`, only queue it for `commit_pending`. The daemon
+        defers so the commit overlaps the actuator write the slice caused instead of delaying
+        it, and commits before it takes the next frame. Anything that refers to a slice
+        (`set_actuator_latency`) commits what is queued first."""
         row = {c: record.get(c) for c in SLICE_COLUMNS}
         row.update(run_id=self.run_id, idx=record["index"], ok=int(bool(record["ok"])),
                    flow_cmd=record.get("flow_cmd", self.flow_cmd))
-        with self._lock, self.db:
-            self.db.execute(f"INSERT OR REPLACE INTO slices ({', '.join(SLICE_COLUMNS)}) "
-                            f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})", row)
-        self.slices += 1
+        with self._lock:
+            self._pending.append(row)
+            if not defer:
+                self._commit_pending_locked()
+
+    def commit_pending(self) -> None:
+        """Commit the slices queued by `add_slice(..., defer=True)`."""
+        with self._lock:
+            self._commit_pending_locked()
+
+    def _commit_pending_locked(self) -> None:
+        if not self._pending:
+            return
+        with self.db:
+            self.db.executemany(f"INSERT OR REPLACE INTO slices ({', '.join(SLICE_COLUMNS)}) "
+                                f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})",
+                                self._pending)
+        self.slices += len(self._pending)
+        self._pending.clear()
 
     def add_gap(self, record: dict[str, Any]) -> None:
         with self._lock, self.db:
@@ -184,9 +204,13 @@ class RunStore:
                 self.run_id, record["bead_id"], record["layer"], record["first_index"],
                 record["last_index"], record["s_from_mm"], record["s_to_mm"], record["reason"]))
 
-    def add_record(self, record: dict[str, Any]) -> None:
-        """A pipeline record (slice or gap)."""
-        (self.add_slice if record["type"] == "slice" else self.add_gap)(record)
+    def add_record(self, record: dict[str, Any], *, defer: bool = False) -> None:
+        """A pipeline record (slice or gap; `defer` as `add_slice`: a gap is committed at
+        once)."""
+        if record["type"] == "slice":
+            self.add_slice(record, defer=defer)
+        else:
+            self.add_gap(record)
 
     def add_event(self, t: float, kind: str, detail: dict[str, Any] | None = None) -> None:
         with self._lock, self.db:
@@ -244,12 +268,16 @@ class RunStore:
 
     def set_actuator_latency(self, bead_id: int, idx: int, latency_ms: float) -> None:
         """The latency from the slice's frame to the actuator write it caused, known only
-        after the write (the slice itself was committed before)."""
+        after the write (the slice itself was committed before, or is now)."""
+        with self._lock:
+            self._commit_pending_locked()
         with self._lock, self.db:
             self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
                             "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
 
     def finish(self, state: str = "finished") -> None:
+        with self._lock:
+            self._commit_pending_locked()
         with self._lock, self.db:
             self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
                             (state, time.time(), self.run_id))
