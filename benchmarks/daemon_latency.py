@@ -3,15 +3,20 @@ actuator write that the slice it measured caused, per slice, as the daemon store
 (`slices.actuator_latency_ms`).
 
 The simulated cell (`cellctl simulate nominal`): the daemon's link, capture, profiler,
-control loop and Modbus driver in their loop; the fake IRC5, the fake valve (a pymodbus
-server on loopback) and the process on a thread of their own, as other machines; the fake
-camera rendering on its thread. The fake camera costs what a RealSense does not: ~7 ms of
-rendering per frame, most of one of this machine's two cores at 90 fps, and the GIL with it.
-So the figure is an upper bound for the daemon on a real cell.
+control loop and Modbus driver in their loop, in this process; the fake IRC5, the fake valve
+(a pymodbus server on loopback), the process and the fake camera in a process of their own
+(cellctl/sim/cell_process.py), the camera's rendering in a third at idle priority.
+
+As on a cell PC: there the robot, the valve and the camera are other machines and the daemon
+has the PC. Here the simulation needs about 1.3 of this machine's 2 cores (the rendering,
+~7 ms a frame at 90 fps, is most of it), so the daemon is given CPU 0 and the simulated
+cell the others (`simulate(peer_cpus=...)`); that is the target's layout. The same job with
+every process free to use every core is printed too ("shared"), for the record: there the
+daemon's latency measures its time-sharing with the simulation.
 
 Target: p99 <= 10 ms. Also printed: the part before profiling (arrival to the frame being
 taken: the pose wait and the queue), and the machine's noise floor.
-Run: .venv/bin/python benchmarks/daemon_latency.py [--runs N]
+Run: .venv/bin/python benchmarks/daemon_latency.py [--runs N] [--shared-runs N]
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
+import os
 import sqlite3
 import sys
 import tempfile
@@ -34,10 +40,10 @@ from cellctl.log import configure_logging  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
 
 
-def _run(db: Path, scenario: str) -> tuple[np.ndarray, np.ndarray]:
+def _run(db: Path, scenario: str, peer_cpus: set[int] | None) -> tuple[np.ndarray, np.ndarray]:
     settings = load_settings(None, ["logging.level=error"])
     gc.collect()
-    result = asyncio.run(simulate(settings, scenario, db_path=db))
+    result = asyncio.run(simulate(settings, scenario, db_path=db, peer_cpus=peer_cpus))
     con = sqlite3.connect(db)
     try:
         rows = np.array(con.execute(
@@ -54,9 +60,33 @@ def _line(name: str, ms: np.ndarray) -> str:
             f"max {ms.max():.1f} ms ({ms.size} slices)")
 
 
+def _layout() -> tuple[set[int], set[int]] | None:
+    """The daemon's CPU and the simulated cell's: the first CPU, and the rest."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None
+    return ({cpus[0]}, set(cpus[1:])) if len(cpus) >= 2 else None
+
+
+def _runs(label: str, n: int, scenario: str, peer_cpus: set[int] | None,
+          tmp: Path) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    before, total, per_run = [], [], []
+    for i in range(n):
+        b, t = _run(tmp / f"{label}{i}.sqlite", scenario, peer_cpus)
+        before.append(b)
+        total.append(t)
+        per_run.append(float(np.percentile(t, 99)))
+        print(_line(f"{label} run {i + 1} to the write", t))
+    return np.concatenate(before), np.concatenate(total), per_run
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=2, help="simulated jobs (~25 s each)")
+    parser.add_argument("--runs", type=int, default=2,
+                        help="simulated jobs with the daemon on a core of its own (~25 s each)")
+    parser.add_argument("--shared-runs", type=int, default=1,
+                        help="simulated jobs with every process on every core (for the record)")
     parser.add_argument("--scenario", default="nominal")
     args = parser.parse_args(argv)
     configure_logging("json", "error")
@@ -64,17 +94,28 @@ def main(argv: list[str] | None = None) -> int:
     rate, longest, lost = hiccups()
     print(f"  machine noise floor: a clock-reading loop is held up > 1 ms {rate:.1f} times/s "
           f"(longest {longest:.1f} ms, {lost * 100:.1f} % of the time lost)")
-    before, total, per_run = [], [], []
+    layout = _layout()
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.runs):
-            b, t = _run(Path(tmp) / f"run{i}.sqlite", args.scenario)
-            before.append(b)
-            total.append(t)
-            per_run.append(float(np.percentile(t, 99)))
-            print(_line(f"run {i + 1} to the write", t))
-    b, t = np.concatenate(before), np.concatenate(total)
-    print(_line("all runs, arrival to the frame being taken", b))
-    print(_line("all runs, arrival to the end of the write", t))
+        if args.shared_runs:
+            _, t, per_run = _runs("shared", args.shared_runs, args.scenario, None, Path(tmp))
+            print(_line("shared, all runs, arrival to the end of the write", t))
+        if layout is None:
+            print("  one CPU only: the daemon cannot have a core of its own; the cell layout "
+                  "is the shared one")
+            daemon_cpus, peer_cpus = None, None
+        else:
+            daemon_cpus, peer_cpus = layout
+            saved = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, daemon_cpus)  # this thread; the daemon's threads inherit it
+            print(f"  cell layout: the daemon on CPU {sorted(daemon_cpus)}, the simulated cell "
+                  f"on CPU {sorted(peer_cpus)}")
+        try:
+            b, t, per_run = _runs("cell", args.runs, args.scenario, peer_cpus, Path(tmp))
+        finally:
+            if daemon_cpus is not None:
+                os.sched_setaffinity(0, saved)
+    print(_line("cell layout, all runs, arrival to the frame being taken", b))
+    print(_line("cell layout, all runs, arrival to the end of the write", t))
     p99 = float(np.percentile(t, 99))
     check("frame arrival to actuator write p99 <= 10 ms", p99 <= 10.0,
           f"p99 {p99:.2f} ms over {t.size} slices (per run: "
