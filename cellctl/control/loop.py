@@ -47,8 +47,8 @@ class PoseSpeed:
         self._t: float | None = None
 
     def __call__(self) -> tuple[float, float] | None:
-        latest = self.buffer.latest()
-        v = None if latest is None else self.buffer.speed_at_robot(latest.robot_t)
+        span = self.buffer.span  # the newest sample's time, without building the sample
+        v = None if span is None else self.buffer.speed_at_robot(span[1])
         if v is None:
             return None
         now = self.now()
@@ -212,7 +212,10 @@ class ControlLoop:
     async def _write(self, u: float, now: float) -> bool:
         """True when the actuator took the value."""
         try:
-            got = await asyncio.wait_for(self.actuator.write(u), self.write_timeout_s)
+            # a timeout scope, not wait_for: wait_for (3.11) runs the write in a task of its
+            # own, so the request left a loop turn later, after whatever else was ready
+            async with asyncio.timeout(self.write_timeout_s):
+                got = await self.actuator.write(u)
             self._written, self._written_t = got, now
             self.counters.writes += 1
             if self.safe_reason == "actuator":  # it answers again: control resumes
@@ -237,7 +240,8 @@ class ControlLoop:
     async def _go_safe(self, cause: str) -> None:
         self.controller.safe(self.clock(), cause)
         try:
-            await asyncio.wait_for(self.actuator.go_safe(), self.write_timeout_s)
+            async with asyncio.timeout(self.write_timeout_s):
+                await self.actuator.go_safe()
             self._written, self._written_t = self.actuator.info.safe_value, self.clock()
             self.counters.safe_writes += 1
         except (ActuatorError, TimeoutError) as exc:
