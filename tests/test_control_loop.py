@@ -92,6 +92,35 @@ async def test_a_failed_write_raises_a_fault_and_tries_the_safe_value() -> None:
     assert valve.setpoint == 0.0 and loop.counters.safe_writes >= 1
 
 
+class HangingValve(FakeActuator):
+    """Takes the setpoint request and never answers (the safe value still gets through)."""
+
+    hang = False
+
+    async def write(self, value: float) -> float:
+        if self.hang:
+            await asyncio.sleep(60.0)
+        return await super().write(value)
+
+
+async def test_a_write_that_is_never_answered_is_a_fault_that_says_so() -> None:
+    cfg = load_settings(None, []).actuator
+    valve, faults, clock = HangingValve(cfg), FaultLog(), Clock()
+    seen = []
+    faults.subscribe(seen.append)
+    loop = ControlLoop(FlowController(ControllerParams(cfg.min, cfg.max, cfg.safe_value)), valve,
+                       faults, lambda: (20.0, 0.0), clock=clock, refresh_s=0.2,
+                       write_timeout_s=0.05)
+    await valve.connect()
+    loop.bead_start(8.0, 2.0, 20.0)
+    await run_for(loop, clock, 0.1, slices_every=0.05)
+    valve.hang = True
+    await asyncio.wait_for(loop.step(), 1.0)  # bounded by the write timeout, not the device
+    assert faults.counts.get("ACTUATOR_FAILED") == 1
+    assert "no answer within control's write timeout of 0.05 s" in seen[-1].detail
+    assert valve.setpoint == 0.0 and loop.safe_reason == "actuator"
+
+
 async def test_stopping_writes_the_safe_value_last() -> None:
     loop, valve, faults, clock = make()
     await valve.connect()

@@ -224,12 +224,21 @@ class ControlLoop:
             return True
         except (ActuatorError, TimeoutError) as exc:
             self.counters.write_errors += 1
-            self.faults.raise_fault("ACTUATOR_FAILED", f"{self.actuator.info.address}: {exc}",
-                                    "trying the safe value")
+            self.faults.raise_fault("ACTUATOR_FAILED", f"{self.actuator.info.address}: "
+                                    f"{self._failure(exc)}", "trying the safe value")
             if self.safe_reason is None:
                 self.safe_reason = "actuator"
             await self._go_safe("actuator")
             return False
+
+    def _failure(self, exc: Exception) -> str:
+        """What went wrong, in words: a driver's error says it; the loop's own timeout (a
+        device that takes the request and never answers, within the driver's retries) has
+        no message of its own."""
+        if isinstance(exc, TimeoutError) and not str(exc):
+            return (f"no answer within control's write timeout of {self.write_timeout_s:g} s "
+                    f"(the device or the link is not answering)")
+        return str(exc)
 
     async def go_safe(self, cause: str) -> None:
         """Write the safe value now (best effort: a failure is logged, not raised). After a
@@ -246,4 +255,4 @@ class ControlLoop:
             self.counters.safe_writes += 1
         except (ActuatorError, TimeoutError) as exc:
             log.error("safe_value_not_written", actuator=self.actuator.info.address,
-                      error=str(exc), hint="the device's own watchdog must drop it")
+                      error=self._failure(exc), hint="the device's own watchdog must drop it")
