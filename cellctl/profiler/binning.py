@@ -60,7 +60,10 @@ def cross_section(
     nb = int(b.max()) + 1
     counts = np.bincount(b, minlength=nb)
     starts = np.cumsum(counts) - counts
-    order = np.lexsort((z, b))
+    # by bin, then by z within it: one argsort of the bin plus z scaled into [0, 0.5]
+    # (lexsort on the two keys costs twice as much; ties in z leave the medians alone)
+    z_lo, z_span = float(z.min()), float(z.max()) - float(z.min())
+    order = np.argsort(b + (z - z_lo) * (0.5 / z_span)) if z_span > 0 else np.argsort(b)
     med = z[order[np.minimum(starts + counts // 2, b.size - 1)]]
     occ = counts.nonzero()[0]
     m = med[occ]

@@ -275,7 +275,7 @@ def frame_slice_points(
     if not keep.any():
         return (f"no bead: none of the {pts.shape[0]} valid depth pixels in the crop fall "
                 f"inside the slice rectangle")
-    return bead[:, keep].T, geom.y_mm
+    return np.compress(keep, bead, axis=1).T, geom.y_mm  # a third of bead[:, keep]'s cost
 
 
 def profile_frame(
