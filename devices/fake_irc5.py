@@ -57,6 +57,9 @@ class FakeRobotConfig:
     faults: tuple[str, ...] = ()
     fault_at: float = 0.4  # fraction of the job at which a fault strikes
     linger_s: float = 0.2  # keep streaming at rest after the job before closing
+    # after the job, keep the link open and stream the rest pose until cancelled, as the
+    # shipped CellctlLink task does between jobs (the simulated cell); else hang up
+    stay_connected: bool = False
     # after a session that broke, the link task waits this long before calling again, as
     # CellctlLink.sys does (its back-off starts at 0.5 s)
     reconnect_delay_s: float = 0.5
@@ -90,6 +93,7 @@ class FakeIRC5:
         self._resumed = asyncio.Event()
         self._clock_jump = 0.0
         self._t0 = 0.0
+        self.job_done = asyncio.Event()  # the job ran through (and its linger)
 
     # --- the robot's clock -------------------------------------------------------------------
 
@@ -286,7 +290,9 @@ class _Session:
                 robot.report.truth.append((t_robot, pc_t))
             await self.writer.drain()
             if not events and prog >= t_end + cfg.linger_s * cfg.time_scale:
-                return True
+                robot.job_done.set()
+                if not cfg.stay_connected:
+                    return True
 
     async def _inject(self, fault: str) -> bool:
         """Apply a fault; True when it ends the session (the robot will call again)."""

@@ -134,6 +134,26 @@ async def test_a_dropped_link_reconnects_fast(trajectory):
     await link.close()
 
 
+async def test_a_robot_that_stays_connected_after_its_job_is_not_lost_at_shutdown(trajectory):
+    """The shipped CellctlLink task keeps the link open between jobs; the daemon's own close
+    at shutdown is not the robot hanging up, so it raises no LINK_LOST."""
+    link, faults = await _link()
+    fake = FakeIRC5(trajectory, FakeRobotConfig(port=link.port, time_scale=25.0, linger_s=0.05,
+                                                stay_connected=True))
+    run = asyncio.create_task(fake.run())
+    try:
+        await asyncio.wait_for(fake.job_done.wait(), 30.0)
+        await asyncio.sleep(0.1)  # the rest pose keeps streaming
+        assert link.connected and not run.done() and fake.report.sessions == 1
+        await link.close()
+        await asyncio.sleep(0.1)
+        assert "LINK_LOST" not in _codes(faults), _codes(faults)
+    finally:
+        run.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await run
+
+
 async def test_stall_closes_the_session(trajectory):
     link, faults = await _link("robot.receive_timeout_s=0.3")
     await _fake(link, trajectory, faults=("stall",))

@@ -273,6 +273,8 @@ class _Session:
                 t_read = time.monotonic()
                 self._cpu_read = time.thread_time()
                 if not data:
+                    if self._closed:  # our own close (shutdown): not the robot's doing
+                        return
                     try:
                         self.decoder.eof()
                     except ProtocolError as err:

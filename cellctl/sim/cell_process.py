@@ -136,11 +136,12 @@ class CellPeers:
                     continue
                 return message
             if not self._proc.is_alive():
-                break
+                raise CellProcessError(f"the simulated cell's process died before it could "
+                                       f"{what} (exit code {self._proc.exitcode}; its error is "
+                                       f"on stderr)")
             await asyncio.sleep(0.01)
         raise CellProcessError(f"the simulated cell's process did not {what} within "
-                               f"{timeout_s:g} s (exit code {self._proc.exitcode}; its error "
-                               f"is on stderr)")
+                               f"{timeout_s:g} s (its error, if any, is on stderr)")
 
     def close(self) -> None:
         """End the process (killed if it will not stop) and free the pipes and the ring."""
@@ -226,7 +227,8 @@ async def _cell(ctl: Connection, frames: Connection, progress, settings: Setting
         robot = FakeIRC5(traj, FakeRobotConfig(
             host="127.0.0.1", port=message[1],
             faults=("drop",) if scenario == "robot-disconnect" else (),
-            fault_at=(fault_time(traj) - t0) / (t1 - t0), time_scale=time_scale))
+            fault_at=(fault_time(traj) - t0) / (t1 - t0), time_scale=time_scale,
+            stay_connected=True))
         stop = asyncio.Event()
         watch = ValveWatch(settings.actuator.safe_value)
         robot_run = asyncio.create_task(robot.run(), name="fake robot")
@@ -235,14 +237,18 @@ async def _cell(ctl: Connection, frames: Connection, progress, settings: Setting
                  asyncio.create_task(_inject(scenario, camera, valve, robot, traj, stop,
                                              time_scale), name="inject")]
         told = asyncio.ensure_future(asyncio.to_thread(ctl.recv))
-        done, _ = await asyncio.wait({robot_run, told}, return_when=asyncio.FIRST_COMPLETED)
+        job_done = asyncio.create_task(robot.job_done.wait(), name="job done")
+        done, _ = await asyncio.wait({job_done, robot_run, told},
+                                     return_when=asyncio.FIRST_COMPLETED)
         if robot_run in done:
-            robot_run.result()
+            robot_run.result()  # the robot's task failed: raised, and told to the daemon
+        if told not in done:
             ctl.send(("robot_done",))
         await told  # ("stop",): the daemon has shut down
         stop.set()
-        robot_run.cancel()
-        await asyncio.gather(robot_run, *peers, return_exceptions=True)
+        for task in (robot_run, job_done):
+            task.cancel()
+        await asyncio.gather(robot_run, job_done, *peers, return_exceptions=True)
         ctl.send(("result", process.beads, watch.safe_while_laying_s))
     finally:
         streamer.stop()
