@@ -62,7 +62,8 @@ def cross_section(
     starts = np.cumsum(counts) - counts
     # by bin, then by z within it: one argsort of the bin plus z scaled into [0, 0.5]
     # (lexsort on the two keys costs twice as much; ties in z leave the medians alone)
-    z_lo, z_span = float(z.min()), float(z.max()) - float(z.min())
+    z_lo = float(z.min())
+    z_span = float(z.max()) - z_lo
     order = np.argsort(b + (z - z_lo) * (0.5 / z_span)) if z_span > 0 else np.argsort(b)
     med = z[order[np.minimum(starts + counts // 2, b.size - 1)]]
     occ = counts.nonzero()[0]

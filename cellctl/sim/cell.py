@@ -30,7 +30,7 @@ from cellctl.link.jobs import Job, load_job
 from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
 from cellctl.service.daemon import CellDaemon
-from cellctl.sim.cell_process import CellPeers
+from cellctl.sim.cell_process import CellOutcome, CellPeers
 from cellctl.sim.process import BeadRecord, clog, drift
 from cellctl.store import RunStore
 
@@ -160,8 +160,6 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     The daemon runs here; the robot, the valve, the process and the camera run in a process
     of their own (sim/cell_process.py), as other machines do in a real cell, on `peer_cpus`
     if given (benchmarks/daemon_latency.py leaves the daemon a core)."""
-    from devices.modbus import ModbusActuator
-
     wall0 = time.monotonic()
     traj = scenario_trajectory(scenario)
     if not 0.25 <= time_scale <= 4.0:
@@ -180,11 +178,10 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
                                                           "host": "127.0.0.1"})})
     peers = CellPeers(settings, scenario, time_scale=time_scale, cpus=peer_cpus)
     try:
-        outcome = await _run_cell(settings, scenario, traj, peers, db_path, progress,
-                                  time_scale, ModbusActuator)
+        daemon, store, outcome = await _run_cell(settings, scenario, traj, peers, db_path,
+                                                 progress, time_scale)
     finally:
         peers.close()
-    daemon, store, outcome = outcome
     result = _score(scenario, closed_loop, traj, outcome.beads, daemon, store, wall0)
     result.safe_while_laying_s = outcome.safe_while_laying_s
     result.width_rms_settled_mm = _settled_rms(traj, outcome.beads,
@@ -193,11 +190,14 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
 
 
 async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: CellPeers,
-                    db_path, progress, time_scale: float, actuator_class):
+                    db_path, progress, time_scale: float
+                    ) -> tuple[CellDaemon, RunStore, CellOutcome]:
     """The daemon against the cell's process, from start-up to the cell's outcome."""
+    from devices.modbus import ModbusActuator
+
     await peers.start()
     assert peers.camera is not None and peers.valve_port is not None
-    actuator = actuator_class(settings.actuator.model_copy(update={"port": peers.valve_port}))
+    actuator = ModbusActuator(settings.actuator.model_copy(update={"port": peers.valve_port}))
     store = RunStore(db_path or settings.store.path, cell=settings.cell.name,
                      settings=settings.model_dump(mode="json", by_alias=True),
                      durable=settings.store.durable, note=f"cellctl simulate {scenario}")

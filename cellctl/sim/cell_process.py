@@ -102,14 +102,8 @@ class CellPeers:
 
     def robot_done(self) -> bool:
         """True once the robot has run the job through."""
-        if not self._robot_done and self._ctl.poll(0):
-            message = self._ctl.recv()
-            if message[0] == "error":
-                raise CellProcessError(f"the simulated cell failed: {message[1]}")
-            self._robot_done = message[0] == "robot_done"
-        if not self._robot_done and not self._proc.is_alive():
-            raise CellProcessError(f"the simulated cell's process died (exit code "
-                                   f"{self._proc.exitcode}); its error is on stderr")
+        if not self._robot_done:
+            self._take("run the job")  # the cell sends nothing else while the job runs
         return self._robot_done
 
     async def finish(self) -> CellOutcome:
@@ -124,24 +118,30 @@ class CellPeers:
     async def _receive(self, timeout_s: float, what: str) -> tuple:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self._ctl.poll(0):
-                try:
-                    message = self._ctl.recv()
-                except EOFError:
-                    break
-                if message[0] == "error":
-                    raise CellProcessError(f"the simulated cell failed to {what}: {message[1]}")
-                if message[0] == "robot_done":
-                    self._robot_done = True
-                    continue
+            message = self._take(what)
+            if message is not None:
                 return message
-            if not self._proc.is_alive():
-                raise CellProcessError(f"the simulated cell's process died before it could "
-                                       f"{what} (exit code {self._proc.exitcode}; its error is "
-                                       f"on stderr)")
             await asyncio.sleep(0.01)
         raise CellProcessError(f"the simulated cell's process did not {what} within "
                                f"{timeout_s:g} s (its error, if any, is on stderr)")
+
+    def _take(self, what: str) -> tuple | None:
+        """The next message waiting, if any. A "robot_done" is noted and passed over; an
+        error, or the process gone, raises naming `what` it was doing."""
+        try:
+            while self._ctl.poll(0):
+                message = self._ctl.recv()
+                if message[0] == "error":
+                    raise CellProcessError(f"the simulated cell failed to {what}: {message[1]}")
+                if message[0] != "robot_done":
+                    return message
+                self._robot_done = True
+        except EOFError:
+            pass  # it closed its end: gone, said below
+        if not self._proc.is_alive():
+            raise CellProcessError(f"the simulated cell's process died before it could {what} "
+                                   f"(exit code {self._proc.exitcode}; its error is on stderr)")
+        return None
 
     def close(self) -> None:
         """End the process (killed if it will not stop) and free the pipes and the ring."""
@@ -276,10 +276,10 @@ class _FrameStreamer:
         streaming = False
         try:
             while not self._stop.is_set():
-                if not streaming or conn.poll(0):
-                    if not conn.poll(0.05):
-                        continue
+                if conn.poll(0 if streaming else 0.05):  # "start" or "stop"
                     streaming = conn.recv()[0] == "start"
+                    continue
+                if not streaming:
                     continue
                 try:
                     self.writer.put(self.camera.read(self.read_timeout_s))

@@ -271,16 +271,16 @@ class RunStore:
         after the write (the slice itself was committed before, or is now)."""
         with self._lock:
             self._commit_pending_locked()
-        with self._lock, self.db:
-            self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
-                            "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
+            with self.db:
+                self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
+                                "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
 
     def finish(self, state: str = "finished") -> None:
         with self._lock:
             self._commit_pending_locked()
-        with self._lock, self.db:
-            self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
-                            (state, time.time(), self.run_id))
+            with self.db:
+                self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
+                                (state, time.time(), self.run_id))
         self.db.close()
 
 
