@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup demo test bench lint clean install
+.PHONY: setup demo test bench lint clean install stress
 
 setup: $(STAMP)
 
@@ -18,11 +18,18 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 demo: setup
 	$(VENV)/bin/cellctl simulate
 
+# Two workers: every test that runs the simulated cell in real time is in the xdist group
+# "cell" (one worker, one cell at a time: two would need more than this machine's 2 cores);
+# the other tests run beside them, so the cell's tests see a busy machine on every run.
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 bench: setup
 	$(PY) benchmarks/run_all.py
+
+# The suite and the demo under stress-ng --cpu 2 (issue 12's acceptance; scripts/stress-ci.sh).
+stress:
+	scripts/stress-ci.sh $(STRESS_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check cellctl devices tests benchmarks scripts

@@ -5,7 +5,8 @@ actuator write that the slice it measured caused, per slice, as the daemon store
 The simulated cell (`cellctl simulate nominal`): the daemon's link, capture, profiler,
 control loop and Modbus driver in their loop, in this process; the fake IRC5, the fake valve
 (a pymodbus server on loopback), the process and the fake camera in a process of their own
-(cellctl/sim/cell_process.py), the camera's rendering in a third at idle priority.
+(cellctl/sim/cell_process.py), the camera's rendering in a third at idle priority
+(`camera.fake.render_priority: idle`).
 
 As on a cell PC: there the robot, the valve and the camera are other machines and the daemon
 has the PC. Here the simulation needs about 1.3 of this machine's 2 cores (the rendering,
@@ -41,7 +42,7 @@ from cellctl.sim.cell import simulate  # noqa: E402
 
 
 def _run(db: Path, scenario: str, peer_cpus: set[int] | None) -> tuple[np.ndarray, np.ndarray]:
-    settings = load_settings(None, ["logging.level=error"])
+    settings = load_settings(None, ["logging.level=error", "camera.fake.render_priority=idle"])
     gc.collect()
     result = asyncio.run(simulate(settings, scenario, db_path=db, peer_cpus=peer_cpus))
     con = sqlite3.connect(db)

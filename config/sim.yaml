@@ -46,6 +46,8 @@ camera:
     mount_error_deg: [0.0, 0.0, 0.0]  # (what `cellctl calibrate plane` finds and corrects)
     seed: 0
     render_process: false     # true: render in a worker process (cellctl simulate turns it on)
+    render_priority: normal   # idle: the worker renders only on spare CPU (the latency benchmark)
+    render_priority: normal   # idle: the worker renders only on spare CPU (the latency benchmark)
   realsense:            # camera.driver: realsense only (docs/realsense.md)
     serial: null
     visual_preset: null

@@ -11,16 +11,20 @@ hold the safe output); check the module's manual.
 
 Faults on demand (`inject`): "silent" (the request is lost: no answer, nothing applied),
 "exception" (answer with a Modbus exception code), "drop" (close the connection without an
-answer), "delay" (answer late), "ignore" (a write is acknowledged but not applied, as by a
-device in local mode: only a read-back shows it). Unit ids other than the configured one get
-exception 0x0B, as from a gateway with nothing behind it.
+answer), "delay" (answer late), "hold" (answer only once `release` is called: a test orders
+a late answer against other requests by cause, not by the wall clock), "ignore" (a write is
+acknowledged but not applied, as by a device in local mode: only a read-back shows it). Unit
+ids other than the configured one get exception 0x0B, as from a gateway with nothing behind it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
+import struct
+import termios
 import time
 import tty
 from dataclasses import dataclass
@@ -32,7 +36,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from cellctl.config.schema import ActuatorSection
 from devices.modbus import counts_to_raw, quiet_pymodbus, raw_to_counts, value_to_counts
 
-FAULTS = ("silent", "exception", "drop", "delay", "ignore")
+FAULTS = ("silent", "exception", "drop", "delay", "hold", "ignore")
 WATCHDOG_PERIODS = 3  # heartbeat periods without a change before the watchdog trips
 
 
@@ -68,7 +72,9 @@ class FakeValve:
         self._last_beat: float | None = None
         self._swallow = 0  # responses to throw away (silent / drop)
         self._echo_written = False  # an ignored write still echoes what was sent
-        self._sleeping: set[asyncio.Task] = set()  # requests held by a "delay" fault
+        self._sleeping: set[asyncio.Task] = set()  # requests held by a "delay" or "hold" fault
+        self._held: list[asyncio.Event] = []  # "hold": one per request held, in arrival order
+        self.held = 0  # requests being held by a "hold" fault now
         self._server: ModbusTcpServer | ModbusSerialServer | None = None
         self._watchdog: asyncio.Task | None = None
 
@@ -93,7 +99,7 @@ class FakeValve:
 
     def inject(self, kind: str, **kwargs) -> Fault:
         """Add a fault (see `Fault`); several can be active, the first that strikes applies
-        (a "delay" then lets the next one apply as well)."""
+        (a "delay" or a "hold" then lets the next one apply as well)."""
         if kind not in FAULTS:
             raise ValueError(f"unknown fault {kind!r}; allowed: {', '.join(FAULTS)}")
         return self.add_fault(Fault(kind, **kwargs))
@@ -104,6 +110,14 @@ class FakeValve:
 
     def clear_faults(self) -> None:
         self.faults.clear()
+
+    def release(self, n: int | None = None) -> None:
+        """Let the first `n` requests held by a "hold" fault answer (None: all), in the order
+        they came."""
+        take = self._held if n is None else self._held[:n]
+        for event in take:
+            event.set()
+        del self._held[:len(take)]
 
     def drop_connections(self) -> None:
         """Close every client connection now (a cable pulled, a module rebooted)."""
@@ -180,7 +194,7 @@ class FakeValve:
                     continue
                 f.times -= 1
             hits.append(f)
-            if f.kind != "delay":
+            if f.kind not in ("delay", "hold"):
                 break
         return hits
 
@@ -194,6 +208,8 @@ class FakeValve:
             for fault in self._strike(address):
                 if fault.kind == "delay":
                     await self._delay(fault.delay_s)
+                elif fault.kind == "hold":
+                    await self._hold()
                 elif fault.kind == "ignore":
                     lost = values is not None
                     self._echo_written = lost
@@ -225,6 +241,19 @@ class FakeValve:
             self.holding[reg] = raw
             self.writes.append((reg, raw))
         return None
+
+    async def _hold(self) -> None:
+        released = asyncio.Event()
+        self._held.append(released)
+        self.held += 1
+        task = asyncio.current_task()
+        assert task is not None
+        self._sleeping.add(task)
+        try:
+            await released.wait()
+        finally:
+            self.held -= 1
+            self._sleeping.discard(task)
 
     async def _delay(self, seconds: float) -> None:
         task = asyncio.current_task()
@@ -267,18 +296,26 @@ class PtyPair:
             self._fds += [master, slave]
             ends.append((master, os.ttyname(slave)))
         (self._a, self.path_a), (self._b, self.path_b) = ends
+        self._slave_b = self._fds[3]
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.crossed_to_b = 0  # bytes carried from path_a's side to path_b's
+
+    def unread_at_b(self) -> int:
+        """Bytes that reached path_b's end and nobody there has read yet: 0 once the program
+        on path_b has taken everything sent to it (a test orders what it sends next by that)."""
+        return struct.unpack("i", fcntl.ioctl(self._slave_b, termios.FIONREAD, b"\0" * 4))[0]
 
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._loop.add_reader(self._a, self._pump, self._a, self._b)
         self._loop.add_reader(self._b, self._pump, self._b, self._a)
 
-    @staticmethod
-    def _pump(src: int, dst: int) -> None:
+    def _pump(self, src: int, dst: int) -> None:
         # We hold both slave ends open, so a read does not fail with EIO when a side closes.
         with contextlib.suppress(OSError):  # a full buffer: the bytes are lost, as on a cable
-            os.write(dst, os.read(src, 4096))
+            n = os.write(dst, os.read(src, 4096))
+            if dst == self._b:
+                self.crossed_to_b += n
 
     def close(self) -> None:
         if self._loop is not None:
@@ -294,8 +331,9 @@ def parse_fault(text: str) -> Fault:
     """`KIND[:key=value,...]` with Fault's fields, e.g. `exception:code=2,after=10`,
     `delay:delay_s=0.05`, `silent:after=100,times=3`, `drop:register=0` (the CLI's --fault)."""
     kind, _, rest = text.partition(":")
-    if kind not in FAULTS:
-        raise ValueError(f"unknown fault {kind!r}; allowed: {', '.join(FAULTS)}")
+    given = tuple(k for k in FAULTS if k != "hold")  # nothing on a command line can release it
+    if kind not in given:
+        raise ValueError(f"unknown fault {kind!r}; allowed: {', '.join(given)}")
     fields: dict[str, float | int] = {}
     allowed = {"code": int, "delay_s": float, "after": int, "times": int, "register": int}
     for item in filter(None, rest.split(",")):

@@ -7,7 +7,10 @@ copies a finished frame. So the scene's height map lives in shared memory, paint
 simulation where it runs, and a worker process renders it and applies the sensor model into
 a second shared buffer. A frame is one small message each way over a pipe; painting and
 rendering still alternate (the camera thread waits for the worker), so the worker never sees
-a half-painted map. The worker runs at idle priority (`give_way`).
+a half-painted map. The worker runs at normal priority by default: under a busy machine an idle
+one (SCHED_IDLE) was starved outright, its frames stopped and the camera failed ("did not
+answer"), which no real camera does; `camera.fake.render_priority: idle` keeps the old
+behaviour for the latency benchmark (`give_way`).
 """
 
 from __future__ import annotations
@@ -91,8 +94,9 @@ class RenderWorker:
 def _serve(conn: Connection, spec: dict[str, Any]) -> None:
     """The worker: render requests until None (its views of the shared buffers are gone by
     the time they are closed)."""
-    give_way()
     camera = CameraSection.model_validate(spec["camera"])
+    if camera.fake.render_priority == "idle":
+        give_way()
     name, shape, origin, resolution = spec["hm"]
     hm_shm, out_shm = SharedMemory(name=name), SharedMemory(name=spec["out"])
     try:
@@ -109,8 +113,9 @@ def _serve(conn: Connection, spec: dict[str, Any]) -> None:
 def give_way() -> None:
     """Run only on CPU time nothing else wants (SCHED_IDLE; else the lowest nice). The
     rendering stands in for what a real camera does in its own silicon: on a cell PC it is
-    not there at all, so here it must not take a core from the daemon, nor from the fake
-    valve whose answers the daemon's latency includes (benchmarks/daemon_latency.py)."""
+    not there at all, so in the latency benchmark it must not take a core from the daemon,
+    nor from the fake valve whose answers the daemon's latency includes
+    (benchmarks/daemon_latency.py). Only there: beside any other busy process it starves."""
     import os
 
     try:

@@ -46,8 +46,11 @@ from dataclasses import dataclass, field
 
 import pytest
 
-THREAD_GRACE_S = 1.0
-FD_GRACE_S = 0.5
+# Generous grace for a busy machine (issue 12): the wait ends as soon as what a test started is
+# gone, so only a real leak ever waits it out; 1 s and 0.5 s failed tests under a CPU hog.
+# LEAKS_GRACE_S sets both (tests/test_leaks.py's inner runs, whose leaks are meant to stay).
+THREAD_GRACE_S = float(os.environ.get("LEAKS_GRACE_S", 10.0))
+FD_GRACE_S = float(os.environ.get("LEAKS_GRACE_S", 5.0))
 LOOP_TURNS = 5  # loop iterations granted to pending tasks before they count as leaked
 
 KINDS = ("thread", "socket", "pty", "pipe", "epoll", "task", "other")  # other: with LEAKS_ALL_FDS

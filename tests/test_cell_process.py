@@ -6,13 +6,18 @@ to start says why; nothing is left running."""
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 
 import numpy as np
 import pytest
 
 from cellctl.config import load_settings
+from cellctl.sim import cell_process
 from cellctl.sim.cell_process import CellPeers, CellProcessError
 from devices.modbus import ModbusActuator
+
+pytestmark = pytest.mark.xdist_group("cell")
 
 
 def _settings():
@@ -67,3 +72,29 @@ def test_the_cells_cpus_must_be_this_machines() -> None:
         CellPeers(_settings(), "nominal", cpus={4096})
     with pytest.raises(ValueError, match="allowed a non-empty set"):
         CellPeers(_settings(), "nominal", cpus=set())
+
+
+@pytest.mark.timeout(120)
+async def test_a_cell_that_hangs_says_what_it_was_doing(monkeypatch, capfd) -> None:
+    """A cell whose process stops (SIGSTOP: no beat, no answer) is reported once it has shown
+    no life for STALL_S, naming its phase; a slow one that still beats is waited for."""
+    monkeypatch.setattr(cell_process, "STALL_S", 1.0)
+    peers = CellPeers(_settings(), "nominal")
+    try:
+        await peers.start()
+        assert peers.status.beat.value > 0  # its loop runs
+        await asyncio.sleep(0.3)
+        assert "waiting for the daemon to start" in peers.status.phase
+        os.kill(peers._proc.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(CellProcessError, match=r"did not finish: it was waiting for the "
+                               r"daemon to start \(idle\) and no sign of life from it for 1 s"):
+                await peers.finish()
+        finally:
+            os.kill(peers._proc.pid, signal.SIGCONT)
+        # continued, it shows where it was (faulthandler) and still finishes when told
+        outcome = await peers.finish()
+        assert outcome.beads == {}
+    finally:
+        peers.close()
+    assert "most recent call first" in capfd.readouterr().err  # its stacks, on its stderr

@@ -129,7 +129,8 @@ async def test_stopping_writes_the_safe_value_last() -> None:
     loop._bead_start_t = loop.clock()
     stop = asyncio.Event()
     task = asyncio.create_task(loop.run(stop))
-    await asyncio.sleep(0.1)
+    while loop.counters.ticks < 5:  # on the real clock: however long five ticks take here
+        await asyncio.sleep(0.01)
     assert valve.setpoint > 0.5
     stop.set()
     await task

@@ -163,15 +163,18 @@ async def test_the_watchdog_is_fed_by_the_control_loop_while_the_valve_answers(
     def pings() -> int:
         return sum("WATCHDOG=1" in m for _, m in notify_socket.drain())
 
-    await asyncio.sleep(1.0)
-    healthy = pings()
-    assert healthy >= 5  # every 0.1 s (half the interval)
+    healthy, deadline = 0, time.monotonic() + 20.0  # pings every 0.1 s, however slow it runs
+    while healthy < 5 and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+        healthy += pings()
+    assert healthy >= 5
     actuator.connected = False  # every write fails from now on
-    await asyncio.sleep(0.3)
+    while not daemon.faults.counts.get("ACTUATOR_FAILED", 0):  # the loop has seen it fail
+        assert time.monotonic() < deadline + 20.0
+        await asyncio.sleep(0.05)
     pings()
     await asyncio.sleep(1.0)
     assert pings() == 0, "a loop whose valve does not answer must let the watchdog bite"
-    assert daemon.faults.counts.get("ACTUATOR_FAILED", 0) >= 1
     actuator.connected = True
     await asyncio.sleep(1.0)
     assert pings() >= 5  # control resumed, and with it the watchdog

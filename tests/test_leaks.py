@@ -121,9 +121,10 @@ def outcomes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[str, s
                                      "asyncio_default_fixture_loop_scope = function\n")
     junit = base / "junit.xml"
     env = {k: v for k, v in os.environ.items() if not k.startswith("LEAKS_")}  # LEAKS_CHECK=0 &c.
+    env["LEAKS_GRACE_S"] = "1"  # its leaks stay for good: no need to wait a busy machine's grace
     proc = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:randomly",
                            "-q", f"--junitxml={junit}", "test_inner.py"],
-                          cwd=base, env=env, capture_output=True, text=True, timeout=60)
+                          cwd=base, env=env, capture_output=True, text=True, timeout=300)
     assert junit.exists(), proc.stdout + proc.stderr
     result: dict[str, tuple[str, str]] = {}
     for case in ET.parse(junit).getroot().iter("testcase"):

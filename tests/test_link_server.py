@@ -172,8 +172,10 @@ async def test_silent_caller_times_out():
     link, faults = await _link("robot.hello_timeout_s=0.2")
     reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
     t0 = time.monotonic()
-    assert await asyncio.wait_for(reader.read(), 2.0) == b""
-    assert time.monotonic() - t0 < 1.0
+    # closed by the server, for the cause named: the hello timeout (not before it; the bound
+    # above is generous, so a machine ten times slower still passes)
+    assert await asyncio.wait_for(reader.read(), 10.0) == b""
+    assert time.monotonic() - t0 >= 0.2
     writer.close()
     assert _codes(faults) == ["LINK_HANDSHAKE_TIMEOUT"]
     await link.close()

@@ -336,9 +336,10 @@ async def test_a_failed_heartbeat_is_logged_and_the_next_one_goes_out():
 
 
 @asynccontextmanager
-async def rtu_pair(*overrides: str) -> AsyncIterator[tuple[FakeValve, ModbusActuator]]:
+async def rtu_pair(*overrides: str, pty: PtyPair | None = None
+                   ) -> AsyncIterator[tuple[FakeValve, ModbusActuator]]:
     """The same over RTU on two ptys joined back to back (parity N: ptys here refuse parity)."""
-    pty = PtyPair()
+    pty = pty or PtyPair()
     pty.start()
     cfg = section("driver=modbus-rtu", "parity=N", *overrides)
     valve = FakeValve(cfg, serial=pty.path_a)
@@ -363,15 +364,28 @@ async def test_rtu_over_a_serial_line():
 
 async def test_rtu_late_write_echo_is_not_read_as_the_setpoint():
     """RTU has no transaction id: a write's late echo arriving while a read waits must not be
-    taken for the read's answer. Write timed out at 0.3 s, its echo at 0.45 s lands while the
-    read (sent at 0.3 s, answered at 0.9 s) waits; margins of 0.15 s either way."""
-    async with rtu_pair("timeout_s=0.3", "retries=0") as (valve, actuator):
-        valve.inject("delay", delay_s=0.45, times=1)
-        valve.inject("delay", delay_s=0.6, after=1, times=1)
+    taken for the read's answer. Ordered by cause, not by the wall clock: the device holds
+    the write's answer until the write has timed out and the read has reached the device;
+    then the echo crosses the line and is taken by the driver's side while the read waits;
+    only then does the read's own answer go. The write is echoed but not applied ("ignore"),
+    so the echo (5.0) and what the device holds (the safe value) differ: a read that returned
+    5.0 took the echo. The pinned pymodbus skips a reply whose function code is not the
+    request's; the driver's own check (ActuatorError "a reply to function 06 came for the
+    read") stands behind it for a client that does not. The read's timeout has only to
+    outlast two frames over a pty, hence a full second."""
+    pty = PtyPair()
+    async with rtu_pair("timeout_s=1.0", "retries=0", pty=pty) as (valve, actuator):
+        valve.inject("hold", times=2)  # the write's answer, then the read's
+        valve.inject("ignore", times=1)  # the write: echoed, not applied
         with pytest.raises(ActuatorTimeout):
             await actuator.write(5.0)
-        with pytest.raises(ActuatorError, match="reply to function 06 came for the read"):
-            await actuator.read()
+        read = asyncio.create_task(actuator.read())
+        assert await eventually(lambda: valve.held == 2)  # the read is at the device, waiting
+        crossed = pty.crossed_to_b
+        valve.release(1)  # the write's late echo (8 bytes)...
+        assert await eventually(lambda: pty.crossed_to_b >= crossed + 8 and pty.unread_at_b() == 0)
+        valve.release()  # ...taken by the driver's side; now the read's answer
+        assert await read == valve.setpoint == actuator.cfg.safe_value
 
 
 async def test_connect_failure_names_what_to_check():

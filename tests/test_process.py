@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from cellctl.sim.process import ProcessSim, clog, drift, step
@@ -69,3 +70,32 @@ def test_a_bead_beside_a_neighbour_grows_until_it_has_added_its_own_area() -> No
     added = np.maximum(sec - neighbour, 0).sum() * (x[1] - x[0])
     assert added == pytest.approx((2 / 3) * 6.0 * 2.0, rel=0.01)
     assert overlap_scale(np.full_like(x, -1.0), x, 6.0, 2.0) == 1.0  # the layer below: lower
+
+
+def test_the_flow_drift_scenario_lays_beads_far_off_target_open_loop() -> None:
+    """The check that the flow-drift scenario's closed-loop bound means something
+    (tests/scenarios/flow-drift.yaml): its disturbance, laid at the nominal flow with no
+    feedback, puts the beads >= 0.35 mm RMS off (a broken feedback would then fail there).
+    The process alone, in the job's time: no real-time cell needed for an open loop."""
+    from cellctl.config import load_settings
+    from cellctl.sim.cell import laid_errors, scenario_process, scenario_trajectory
+
+    settings = load_settings(None, [])
+    traj = scenario_trajectory("flow-drift")
+    process = scenario_process(settings, "flow-drift", traj)
+    dt = 0.004
+    for t in np.arange(float(traj.t[0]), float(traj.t[-1]), dt):
+        b, _ = traj.bead_at(t)
+        process.step_along(traj, t, dt, 0.0 if b is None else traj.beads[b].nominal_flow)
+    w, _ = laid_errors(traj, process.beads)
+    assert len(process.beads) == 10
+    drifted = float(np.sqrt(np.nanmean(w**2)))
+    assert drifted >= 0.35
+    # and with no disturbance the same open loop lays far closer (the rest is each bead's
+    # start, laid narrow while the flow comes up): it is the drift
+    calm = scenario_process(settings, "nominal", traj)
+    for t in np.arange(float(traj.t[0]), float(traj.t[-1]), dt):
+        b, _ = traj.bead_at(t)
+        calm.step_along(traj, t, dt, 0.0 if b is None else traj.beads[b].nominal_flow)
+    w, _ = laid_errors(traj, calm.beads)
+    assert float(np.sqrt(np.nanmean(w**2))) < drifted / 2

@@ -195,7 +195,10 @@ def test_clock_offset_follows_a_wall_step_at_once():
 def test_clock_offset_on_the_real_clocks():
     import time
     c = ClockOffset()
-    assert c.sample() == pytest.approx(time.monotonic() - time.time(), abs=0.01)
+    m0 = time.monotonic()
+    w = time.time()
+    m1 = time.monotonic()  # the true offset lies in [m0 - w, m1 - w], however busy the machine
+    assert m0 - w - 0.01 <= c.sample() <= m1 - w + 0.01
 
 
 @pytest.mark.parametrize("frame_us, sensor_us, exposure_us, shift_ms", [

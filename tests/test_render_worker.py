@@ -14,6 +14,8 @@ from cellctl.sim.cell import cell_job
 from cellctl.sim.scene import TrajectoryScene
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
 
+SHARED: set[str] = set()  # the shared-memory blocks the render workers made
+
 
 def _frame(render_process: bool, at_s: float) -> tuple[np.ndarray, FakeDepthCamera]:
     s = load_settings(None, [f"camera.fake.render_process={str(render_process).lower()}",
@@ -23,6 +25,8 @@ def _frame(render_process: bool, at_s: float) -> tuple[np.ndarray, FakeDepthCame
     scene = TrajectoryScene(traj, raster_mm=0.1, margin_mm=footprint_margin_mm(s.camera))
     cam = FakeDepthCamera(s.camera, scene, lambda _now: t0 + at_s)
     cam.start()
+    if cam._worker is not None:
+        SHARED.update((cam._worker._hm_shm.name, cam._worker._out_shm.name))
     try:
         return cam.read(10.0).depth, cam
     finally:
@@ -30,7 +34,6 @@ def _frame(render_process: bool, at_s: float) -> tuple[np.ndarray, FakeDepthCame
 
 
 def test_the_worker_renders_what_the_thread_renders() -> None:
-    shm_before = set(os.listdir("/dev/shm"))
     a, _ = _frame(False, 3.0)
     b, cam = _frame(True, 3.0)  # 3 s into the job: a bead painted in the parent
     valid_a, valid_b = a > 0, b > 0
@@ -41,4 +44,6 @@ def test_the_worker_renders_what_the_thread_renders() -> None:
     # the bead is there: the parent's painting reached the worker
     empty, _ = _frame(True, -5.0)
     assert np.abs(b[both & (empty > 0)].astype(int) - empty[both & (empty > 0)]).max() > 10
-    assert cam._worker is None and set(os.listdir("/dev/shm")) <= shm_before
+    # the worker's blocks are gone (only its own: another test's cell may run beside this)
+    assert cam._worker is None and SHARED and not {n.lstrip("/") for n in SHARED} & set(
+        os.listdir("/dev/shm"))

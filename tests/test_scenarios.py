@@ -1,7 +1,11 @@
 """Whole-daemon scenario tests from files, as Klipper keeps its: each `tests/scenarios/*.yaml`
 names a scenario of the simulated cell (`cellctl simulate`) and what must come of it: the
 faults raised, the safe value reaching the valve, no mark lost, the store holding it all, the
-beads as laid within bounds. Each runs the job in real time (~25 s).
+beads as laid within bounds. Each runs the job in real time (~25 s), all of them on one
+xdist worker (group "cell": one simulated cell at a time), beside the rest of the suite.
+
+`busy_cpus: N` runs the scenario while N CPUs are kept busy (tests/cpu_hog.py): the cell must
+hold its expectations on a busy machine, and start and finish there.
 
 Expectation keys (all optional):
 - `marks`: slices + gap marks, exactly (no mark unaccounted for);
@@ -25,11 +29,15 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cpu_hog import cpu_hog
 
 from cellctl.config import load_settings
 from cellctl.sim.cell import SCENARIOS, CellResult, simulate
 from cellctl.store import runs
 
+pytestmark = pytest.mark.xdist_group("cell")
+
+TOP = {"scenario", "set", "open_loop", "busy_cpus", "expect"}
 FILES = sorted((Path(__file__).parent / "scenarios").glob("*.yaml"))
 KNOWN = {"marks", "min_slices", "min_gap_marks", "width_rms_max_mm", "width_rms_min_mm",
          "height_rms_max_mm", "width_rms_settled_max_mm", "faults", "faults_absent",
@@ -42,6 +50,8 @@ def _load(path: Path) -> dict:
     assert spec["scenario"] in SCENARIOS, f"{path.name}: unknown scenario {spec['scenario']!r}"
     unknown = set(spec.get("expect", {})) - KNOWN
     assert not unknown, f"{path.name}: unknown expectations {sorted(unknown)}; known: {sorted(KNOWN)}"
+    top = set(spec) - TOP
+    assert not top, f"{path.name}: unknown keys {sorted(top)}; known: {sorted(TOP)}"
     return spec
 
 
@@ -57,8 +67,9 @@ def test_scenario(path: Path, tmp_path: Path) -> None:
     spec = _load(path)
     settings = load_settings(None, ["logging.level=error", *spec.get("set", [])])
     db = tmp_path / "runs.sqlite"
-    result = asyncio.run(simulate(settings, spec["scenario"],
-                                  closed_loop=not spec.get("open_loop", False), db_path=db))
+    with cpu_hog(spec.get("busy_cpus", 0)):
+        result = asyncio.run(simulate(settings, spec["scenario"],
+                                      closed_loop=not spec.get("open_loop", False), db_path=db))
     _check(spec["expect"], result, db)
 
 
@@ -114,6 +125,10 @@ def _check(expect: dict, r: CellResult, db: Path) -> None:
         for cause in expect.get("corrections_absent", []):
             assert cause not in causes, (cause, causes)
         assert con.execute("SELECT COUNT(*) FROM slices WHERE flow_cmd IS NULL").fetchone()[0] == 0
+        # each slice that corrected the flow carries its latency from frame to actuator write
+        stamped = [x for (x,) in con.execute(
+            "SELECT actuator_latency_ms FROM slices WHERE actuator_latency_ms IS NOT NULL")]
+        assert len(stamped) > 10 and min(stamped) > 0, stamped[:5]
         # the job's structure as the robot announced it: one job, its layers, beads that ended
         assert con.execute("SELECT COUNT(*) FROM jobs WHERE t_end > t_start").fetchone()[0] == 1
         layers = {n for (n,) in con.execute("SELECT layer FROM layers WHERE t_end > t_start")}

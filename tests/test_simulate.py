@@ -3,30 +3,40 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 from pathlib import Path
+
+import pytest
 
 from cellctl.cli import main
 from cellctl.sim.cell import SCENARIOS
 from cellctl.store import slice_rows
 
 
-def test_a_valve_that_stops_answering_is_a_fault_and_the_cell_carries_on(tmp_path: Path,
-                                                                          capsys) -> None:
-    code = main(["simulate", "modbus-timeout", "--json", "--out", str(tmp_path),
+@pytest.mark.xdist_group("cell")
+def test_the_open_loop_cell_from_the_command_line(tmp_path: Path, capsys) -> None:
+    """`cellctl simulate SCENARIO --open-loop --json --out DIR` end to end (the shortest job,
+    speed-ramp): the summary, the database where asked, the report, and feedback off: no
+    slice moved the valve. The closed-loop scenarios' outcomes are tests/test_scenarios.py's."""
+    code = main(["simulate", "speed-ramp", "--open-loop", "--json", "--out", str(tmp_path),
                  "--set", "logging.level=error"])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert code == 0 and summary["scenario"] == "modbus-timeout"
-    assert summary["faults"].get("ACTUATOR_FAILED", 0) >= 1
-    assert summary["slices"] >= 200  # measuring went on
+    assert code == 0 and summary["scenario"] == "speed-ramp" and summary["closed_loop"] is False
+    assert summary["slices"] >= 20  # measuring goes on without feedback
     assert Path(summary["run_db"]) == tmp_path / "runs.sqlite"
+    assert Path(summary["report"]).is_relative_to(tmp_path) and Path(summary["report"]).exists()
     assert set(summary) >= {"scenario", "closed_loop", "slices", "gaps", "width_rms_error_mm",
                             "height_rms_error_mm", "width_max_abs_error_mm", "faults",
                             "latency_p99_ms", "wall_s", "run_db", "report"}
-    # each slice that corrected the flow carries its latency from frame to actuator write
     rows = list(slice_rows(summary["run_db"], summary["run_id"]))
-    stamped = [r["actuator_latency_ms"] for r in rows if r["actuator_latency_ms"] is not None]
-    assert len(stamped) > 50 and all(x > 0 for x in stamped)
-    assert summary["latency_p99_ms"] > 0
+    assert len(rows) == summary["slices"]
+    assert all(r["actuator_latency_ms"] is None for r in rows)  # no slice wrote the valve
+    con = sqlite3.connect(summary["run_db"])
+    try:
+        causes = {c for (c,) in con.execute("SELECT DISTINCT cause FROM corrections")}
+    finally:
+        con.close()
+    assert "slice" not in causes
 
 
 def test_the_scenarios_are_listed(capsys) -> None:

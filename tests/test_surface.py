@@ -83,3 +83,18 @@ def test_only_the_previous_bead_is_the_surface_before() -> None:
     own = mem.own_area(0, _geometry(10.0, 20.0), (X, after), (-3.0, 3.0))
     assert own == pytest.approx(np.trapezoid(deposit[np.abs(X) <= 4.5], X[np.abs(X) <= 4.5]),
                                 rel=1e-3)
+
+
+def test_the_neighbours_end_caps_are_not_remembered() -> None:
+    """A slice within a bead width of a bead's start or end reads its cap, not a section:
+    the bead beside it is compared with no neighbour there rather than with the cap."""
+    mem = SurfaceMemory()
+    for s in np.arange(0.0, 50.0 + 1e-9, 2.5):
+        mem.add(1, 0, _geometry(0.0, s), (X, _parabola(X, 0.0, 6.0, 2.0)), s_mm=s)
+    mem.close(1, length_mm=50.0, cap_mm=6.0)
+    ys = np.array([0.0, 2.5, 5.0, 7.5, 25.0, 42.5, 45.0, 50.0])
+    z = mem.before_at(0, np.column_stack([np.zeros_like(ys), ys]))
+    seen = np.isfinite(z)
+    # within 1.5 mm (MATCH_MM) of a kept slice (7.5 ... 42.5 mm) counts; the caps do not
+    assert seen.tolist() == [False, False, False, True, True, True, False, False]
+    assert z[seen] == pytest.approx(2.0)

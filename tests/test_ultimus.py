@@ -340,7 +340,9 @@ async def test_no_answer_times_out_within_the_configured_time(fake):
         with pytest.raises(ActuatorTimeout, match="no answer to ENQ within 0.2 s") as err:
             await dev.write(30.0)
         elapsed = time.monotonic() - t0
-        assert 0.35 < elapsed < 2.0  # two attempts of 0.2 s, plus the drain after each
+        # two attempts of 0.2 s, plus the drain after each: not less, and not the protocol's
+        # 2 s per attempt (a bound a machine ten times slower still meets)
+        assert 0.35 < elapsed < 4.0
         assert fake.path in str(err.value) and "cable" in str(err.value)
         fake.clear_faults()
         assert await dev.write(30.0) == 30.0
@@ -494,12 +496,14 @@ async def test_the_fake_refuses_an_out_of_range_pressure(fake):
 def test_the_fakes_communication_timeout():
     """ENQ answered, then no packet: A2 after the protocol's timeout (2 s; 0.1 s here)."""
     with FakeUltimus(comm_timeout_s=0.1) as fake, serial.Serial(fake.path, 115200,
-                                                                timeout=1.0) as port:
+                                                                timeout=5.0) as port:
         port.write(bytes([ENQ]))
         assert port.read(1) == bytes([ACK])
         t0 = time.monotonic()
-        assert port.read(8) == b"\x0202A22B\x03"
-        assert 0.05 < time.monotonic() - t0 < 0.9
+        assert port.read(8) == b"\x0202A22B\x03"  # within the port's 5 s, or short
+        # after the 0.1 s it was given, not before, and not after the protocol's own 2 s
+        # (1.5 s: room for a machine ten times slower)
+        assert 0.05 < time.monotonic() - t0 < 1.5
 
 
 # ------------------------------------------------------------------ config and command line

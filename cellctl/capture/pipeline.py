@@ -112,7 +112,7 @@ class CapturePipeline:
         elif isinstance(msg, BeadEnd):
             self.scheduler.bead_end(msg.bead_id, msg.robot_time)
         elif isinstance(msg, JobEnd):
-            self.finish()
+            self.scheduler.job_end(msg.robot_time)
         self._emit_gaps()
 
     def finish(self) -> None:
@@ -125,12 +125,13 @@ class CapturePipeline:
             return
         track = self.scheduler.track_of(self._current)
         path = track.vertices(min_spacing_mm=0.5) if track is not None else None
+        info = self._beads[self._current].info
         if path is not None and len(path) >= 2:
-            info = self._beads[self._current].info
             xy = path[:, :2]
             self._layer_paths.setdefault(info.layer, NearestPoints()).extend(
                 xy, np.zeros(len(xy)))
-        self.surfaces.close(self._current)
+        self.surfaces.close(self._current, cap_mm=info.target_width_mm,
+                            length_mm=track.length_mm if track is not None else None)
         self._current = None
 
     # --- frames ---------------------------------------------------------------------------
@@ -169,7 +170,8 @@ class CapturePipeline:
             own = self.surfaces.own_area(cap.mark.layer, geometry, prof.section,
                                          (float(prof.left_edge_mm), float(prof.right_edge_mm)))
             record["own_area_mm2"] = None if own is None else round(own, 4)
-            self.surfaces.add(cap.mark.bead_id, cap.mark.layer, geometry, prof.section)
+            self.surfaces.add(cap.mark.bead_id, cap.mark.layer, geometry, prof.section,
+                              s_mm=cap.mark.s_mm)
         self.sink(record)
 
     def _on_layer_below(self, cap: Capture) -> tuple[SliceGeometry, float | None]:

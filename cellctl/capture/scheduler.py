@@ -133,8 +133,21 @@ class CaptureScheduler:
                 bead.track.end(robot_t)
                 self._collect(bead)
 
+    def job_end(self, robot_t: float) -> None:
+        """The job ended: a bead still being laid ends here. The beads stay open to take the
+        poses stamped up to their ends that arrive after the event (the robot sends it before
+        its last ticks' poses) and to measure their last marks: closed at once, the last
+        bead lost its last mark, neither a slice nor a gap (CI: nominal bead 24 mark 20; the
+        recording test's bead 2). They close as any bead does: END_LINGER_S after their end,
+        at the next bead's start, or at `finish`."""
+        self.sync_poses()
+        for bead in self._open:
+            if not bead.track.ended:
+                bead.track.end(robot_t)
+                self._collect(bead)
+
     def finish(self) -> None:
-        """Job end or shutdown: every unmeasured mark is a gap."""
+        """Shutdown or the end of a recording: every unmeasured mark is a gap."""
         self.sync_poses()
         for bead in self._open:
             if not bead.track.ended:

@@ -10,7 +10,12 @@ saw nothing, the surface before is interpolated between what they did see. The d
 material this bead added, which is what the flow put there.
 
 Only the previous bead of the layer is kept: the one before it was measured before the
-previous bead existed, and would be a stale "before" where the two overlap.
+previous bead existed, and would be a stale "before" where the two overlap. Its end caps (a
+bead width at each end) are left out: there it is no full section (rounded, and laid narrow
+while the flow came up), and a slice there reads the cap, not a section. Beside them a bead
+falls back to the profiler's own area, and the fill correction sees no neighbour: a cap
+read as the neighbour's crest moved the valve for nobody's pitch error (CI, nominal, the
+ahead point past a bead's end over the next bead's start).
 """
 
 from __future__ import annotations
@@ -40,25 +45,30 @@ class SurfaceMemory:
     `own_area` for a slice of the bead being laid."""
 
     def __init__(self) -> None:
-        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._pending: dict[int, list[tuple[float | None, np.ndarray, np.ndarray]]] = {}
         self._before: dict[int, NearestPoints] = {}  # per layer: the previous bead's surface
         self._layer_of: dict[int, int] = {}
 
     def add(self, bead_id: int, layer: int, geometry: SliceGeometry,
-            section: tuple[np.ndarray, np.ndarray]) -> None:
+            section: tuple[np.ndarray, np.ndarray], s_mm: float | None = None) -> None:
+        """A measured slice of `bead_id`, `s_mm` along it (None: not known, never a cap)."""
         xy, z = section_world(geometry, section[0], section[1])
-        self._pending.setdefault(bead_id, []).append((xy, z))
+        self._pending.setdefault(bead_id, []).append((s_mm, xy, z))
         self._layer_of[bead_id] = layer
 
-    def close(self, bead_id: int) -> None:
-        """The bead is finished: its surface is what the next bead of its layer lies beside."""
+    def close(self, bead_id: int, *, length_mm: float | None = None, cap_mm: float = 0.0) -> None:
+        """The bead is finished: its surface is what the next bead of its layer lies beside,
+        less its slices within `cap_mm` of either end (its start, and `length_mm`)."""
         rows = self._pending.pop(bead_id, None)
-        if not rows:
+        layer = self._layer_of.pop(bead_id, None)
+        if not rows or layer is None:
             return
         points = NearestPoints()
-        for xy, z in rows:
+        for s, xy, z in rows:
+            if s is not None and (s < cap_mm or (length_mm is not None and s > length_mm - cap_mm)):
+                continue
             points.extend(xy, z)
-        self._before[self._layer_of.pop(bead_id)] = points
+        self._before[layer] = points
 
     def own_area(self, layer: int, geometry: SliceGeometry, section: tuple[np.ndarray, np.ndarray],
                  edges_mm: tuple[float, float], reach_mm: float = REACH_MM) -> float | None:

@@ -86,6 +86,11 @@ class FakeCameraSection(_Section):
                                  "memory), so the simulation's ~7 ms a frame stays out of the "
                                  "daemon's process, as with a real camera; `cellctl simulate` "
                                  "turns it on")
+    render_priority: Literal["normal", "idle"] = Field(
+        "normal", description="the render worker's CPU priority: normal shares the CPU fairly "
+        "(the camera keeps its frame rate on a busy machine); idle (SCHED_IDLE) renders only "
+        "on time nothing else wants, so a benchmark that gives the daemon the machine measures "
+        "the daemon and not the rendering (benchmarks/daemon_latency.py)")
 
 
 class RealSenseSection(_Section):

@@ -51,6 +51,8 @@ from cellctl.log import get_logger
 
 log = get_logger("cellctl.link")
 
+FLOOD_WINDOW_S = 0.5  # max_frame_rate_hz is held over any span this long
+
 # (seq, pc time read, pc time in the buffer, CPU seconds this thread spent in between)
 Trace = Callable[[int, float, float, float], None]
 
@@ -232,6 +234,8 @@ class _Session:
         self._hb_sent: dict[int, float] = {}
         self._window_start = time.monotonic()
         self._window_frames = 0
+        self._recent: deque[tuple[float, int]] = deque()  # (read time, frames) in FLOOD_WINDOW_S
+        self._recent_frames = 0
         self._last_robot_t: float | None = None
         self._cpu_read = 0.0
         self._clock_batch: list[tuple[float, float]] = []
@@ -356,17 +360,24 @@ class _Session:
             return True
 
     def _flooding(self, n: int, now: float) -> bool:
+        """More frames within the last FLOOD_WINDOW_S than max_frame_rate_hz allows, checked
+        at every read: a burst is caught however the window's edges fall on it, and on a
+        busy machine that reads it late (a check only at the window's end let a burst split
+        across two windows, or one cut short by the session's end, pass)."""
         cfg = self.link.cfg
         self._window_frames += n
         span = now - self._window_start
-        if span >= 0.5:
-            rate = self._window_frames / span
-            self.link.metrics.pose_rate_hz = rate
+        if span >= 0.5:  # the rate shown by `cellctl status`
+            self.link.metrics.pose_rate_hz = self._window_frames / span
             self._window_start, self._window_frames = now, 0
-            if rate > cfg.max_frame_rate_hz:
-                self._fault("LINK_FLOOD", f"{rate:.0f} frames/s (allowed <= "
-                            f"{cfg.max_frame_rate_hz:g})")
-                return True
+        self._recent.append((now, n))
+        self._recent_frames += n
+        while self._recent[0][0] < now - FLOOD_WINDOW_S:
+            self._recent_frames -= self._recent.popleft()[1]
+        if self._recent_frames > cfg.max_frame_rate_hz * FLOOD_WINDOW_S:
+            self._fault("LINK_FLOOD", f"{self._recent_frames} frames within {FLOOD_WINDOW_S:g} s "
+                        f"(allowed <= {cfg.max_frame_rate_hz:g} frames/s)")
+            return True
         return False
 
     def _dispatch(self, frame: Frame, t_read: float) -> None:

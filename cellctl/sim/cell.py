@@ -31,7 +31,7 @@ from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
 from cellctl.service.daemon import CellDaemon
 from cellctl.sim.cell_process import CellOutcome, CellPeers
-from cellctl.sim.process import BeadRecord, clog, drift
+from cellctl.sim.process import BeadRecord, ProcessSim, clog, drift
 from cellctl.store import RunStore
 
 log = get_logger("cellctl.simulate")
@@ -151,6 +151,36 @@ def disturbances_for(scenario: str, traj: Trajectory) -> tuple[tuple, tuple[floa
     return (), ()
 
 
+def scenario_process(settings: Settings, scenario: str, traj: Trajectory) -> ProcessSim:
+    """The deposition a scenario lays: the job's first bead sets the gain (its target area at
+    its speed from its nominal flow), the valve's lag and dead time are the actuator's, and
+    the scenario's disturbances act on the gain."""
+    from cellctl.sim.closed_loop import target_area
+
+    b0 = traj.beads[0]
+    gain = target_area(b0) * b0.speed_mm_s / b0.nominal_flow
+    return ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
+                      aspect=b0.width_mm / b0.height_mm,
+                      disturbances=disturbances_for(scenario, traj)[0],
+                      max_area_mm2=2.0 * target_area(b0))
+
+
+def laid_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[np.ndarray, np.ndarray]:
+    """Laid width and height minus the job's targets, every 0.5 mm from a bead width after
+    each bead's start to a bead width before its end (NaN where nothing was laid)."""
+    errs_w, errs_h = [], []
+    for bead in traj.beads:
+        rec = beads.get(bead.id)
+        if rec is None or len(rec.s) < 2:
+            continue
+        s = np.arange(bead.width_mm, rec.s[-1] - bead.width_mm, 0.5)
+        errs_w.append(rec.width_at(s) - bead.width_mm)
+        errs_h.append(rec.height_at(s) - bead.height_mm)
+    w = np.concatenate(errs_w) if errs_w else np.array([np.nan])
+    h = np.concatenate(errs_h) if errs_h else np.array([np.nan])
+    return w, h
+
+
 async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
                    db_path: str | Path | None = None, progress=None,
                    time_scale: float = 1.0, peer_cpus: set[int] | None = None) -> CellResult:
@@ -251,16 +281,7 @@ def _settled_rms(traj: Trajectory, beads: dict[int, BeadRecord],
 
 def _score(scenario: str, closed_loop: bool, traj: Trajectory, beads: dict[int, BeadRecord],
            daemon: CellDaemon, store: RunStore, wall0: float) -> CellResult:
-    errs_w, errs_h = [], []
-    for bead in traj.beads:
-        rec = beads.get(bead.id)
-        if rec is None or len(rec.s) < 2:
-            continue
-        s = np.arange(bead.width_mm, rec.s[-1] - bead.width_mm, 0.5)
-        errs_w.append(rec.width_at(s) - bead.width_mm)
-        errs_h.append(rec.height_at(s) - bead.height_mm)
-    w = np.concatenate(errs_w) if errs_w else np.array([np.nan])
-    h = np.concatenate(errs_h) if errs_h else np.array([np.nan])
+    w, h = laid_errors(traj, beads)
     results = daemon.capture.results if daemon.capture is not None else []
     slices = [r for r in results if r["type"] == "slice"]
     p99 = daemon.feedback.latency_p99_ms()

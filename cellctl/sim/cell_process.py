@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import faulthandler
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -35,15 +37,37 @@ from devices.frame_ring import FrameRing, RingCamera, RingWriter
 
 log = get_logger("cellctl.simulate")
 
-START_TIMEOUT_S = 90.0  # two spawned interpreters importing numpy, OpenCV, pymodbus
-FINISH_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 90.0  # to its first sign of life: a spawned interpreter importing numpy, OpenCV
+# Once its loop runs it beats; the daemon's side waits as long as it does, within two limits
+# that only a hung process reaches, however slow or busy the machine:
+STALL_S = 30.0  # no beat for this long: the cell's loop is blocked
+PHASE_LIMIT_S = 120.0  # one phase of its start or its finish, beating but going nowhere
+BEAT_S = 0.05
 # the process's time step: 0.1 mm of travel at 25 mm/s, finer than the 0.5 mm the score
 # samples
 PROCESS_STEP_S = 0.004
 
 
 class CellProcessError(RuntimeError):
-    """The simulated cell's process failed to start or to answer; the message says which."""
+    """The simulated cell's process failed to start or to answer; the message says which, and
+    what the process was doing then."""
+
+
+class CellStatus:
+    """What the cell's process shows the daemon's side without a message: how far the job
+    is, a beat from its loop, and the phase it is in (a hang names it)."""
+
+    def __init__(self, ctx) -> None:
+        self.progress = ctx.Value("d", 0.0, lock=False)
+        self.beat = ctx.Value("Q", 0, lock=False)
+        self._phase = ctx.Array("c", 96, lock=False)
+
+    @property
+    def phase(self) -> str:
+        return self._phase.value.decode(errors="replace") or "starting its interpreter"
+
+    def enter(self, phase: str) -> None:
+        self._phase.value = phase.encode()[:95]
 
 
 @dataclass
@@ -70,13 +94,13 @@ class CellPeers:
         ctx = mp.get_context("spawn")  # not fork: the daemon's process has threads
         self._ctl, ctl_child = ctx.Pipe()
         self._frames, frames_child = ctx.Pipe()
-        self._progress = ctx.Value("d", 0.0, lock=False)
+        self.status = CellStatus(ctx)
         spec = {"settings": settings.model_dump(mode="json", by_alias=True),
                 "scenario": scenario, "time_scale": time_scale, "ring": self._ring.name,
                 "cpus": None if cpus is None else sorted(cpus)}
         # not a daemonic process: it starts the camera's render worker; `close` ends it
-        self._proc = ctx.Process(target=_serve, args=(ctl_child, frames_child, self._progress,
-                                                      spec), name="sim-cell")
+        self._proc = ctx.Process(target=_serve, args=(ctl_child, frames_child, self.status, spec),
+                                 name="sim-cell")
         self._proc.start()
         ctl_child.close()
         frames_child.close()
@@ -87,7 +111,7 @@ class CellPeers:
 
     async def start(self) -> None:
         """Wait for the valve to listen and the camera to be ready."""
-        reply = await self._receive(START_TIMEOUT_S, "start")
+        reply = await self._receive("start")
         _, self.valve_port, info = reply
         self.camera = RingCamera(info, self._ring, self._frames)
 
@@ -98,7 +122,7 @@ class CellPeers:
     @property
     def progress(self) -> float:
         """How far through the job the program is, 0..1."""
-        return float(self._progress.value)
+        return float(self.status.progress.value)
 
     def robot_done(self) -> bool:
         """True once the robot has run the job through."""
@@ -111,19 +135,40 @@ class CellPeers:
         return what was laid."""
         self._ctl.send(("stop",))
         while True:
-            reply = await self._receive(FINISH_TIMEOUT_S, "finish")
+            reply = await self._receive("finish")
             if reply[0] == "result":
                 return CellOutcome(reply[1], reply[2])
 
-    async def _receive(self, timeout_s: float, what: str) -> tuple:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+    async def _receive(self, what: str) -> tuple:
+        """The next message, waited for as long as the process shows life (see STALL_S and
+        PHASE_LIMIT_S); a message already waiting is taken whatever the clock says."""
+        status = self.status
+        beat, phase = status.beat.value, status.phase
+        beat_at = phase_at = time.monotonic()
+        while True:
             message = self._take(what)
             if message is not None:
                 return message
+            now = time.monotonic()
+            if status.beat.value != beat:
+                beat, beat_at = status.beat.value, now
+            if status.phase != phase:
+                phase, phase_at = status.phase, now
+            silent = START_TIMEOUT_S if beat == 0 else STALL_S
+            if now - beat_at > silent:
+                self._hung(what, f"no sign of life from it for {silent:g} s")
+            if now - phase_at > PHASE_LIMIT_S:
+                self._hung(what, f"it has been at that for {PHASE_LIMIT_S:g} s")
             await asyncio.sleep(0.01)
-        raise CellProcessError(f"the simulated cell's process did not {what} within "
-                               f"{timeout_s:g} s (its error, if any, is on stderr)")
+
+    def _hung(self, what: str, why: str) -> None:
+        """Raise for a process that stopped answering, after it wrote its threads' stacks."""
+        with contextlib.suppress(OSError, ValueError):
+            os.kill(self._proc.pid, signal.SIGUSR1)  # faulthandler, registered in _serve
+            time.sleep(0.2)
+        raise CellProcessError(f"the simulated cell's process did not {what}: it was "
+                               f"{self.status.phase} and {why} (its threads' stacks are on "
+                               f"stderr)")
 
     def _take(self, what: str) -> tuple | None:
         """The next message waiting, if any. A "robot_done" is noted and passed over; an
@@ -161,14 +206,16 @@ class CellPeers:
 
 # --- the cell's side -------------------------------------------------------------------------
 
-def _serve(ctl: Connection, frames: Connection, progress, spec: dict[str, Any]) -> None:
+def _serve(ctl: Connection, frames: Connection, status: CellStatus, spec: dict[str, Any]) -> None:
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the daemon's side asks on a hang
+    status.enter("loading the settings")
     if spec["cpus"]:  # before any thread: they, and the render worker, inherit it
         os.sched_setaffinity(0, spec["cpus"])
     settings = Settings.model_validate(spec["settings"])
     configure_logging(settings.logging.format, settings.logging.level)
     ring = FrameRing((settings.camera.height, settings.camera.width), name=spec["ring"])
     try:
-        asyncio.run(_cell(ctl, frames, progress, settings, spec["scenario"],
+        asyncio.run(_cell(ctl, frames, status, settings, spec["scenario"],
                           spec["time_scale"], ring))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass  # the daemon's side went away
@@ -190,25 +237,36 @@ class ValveWatch:
     safe_while_laying_s: float = 0.0
 
 
-async def _cell(ctl: Connection, frames: Connection, progress, settings: Settings,
+async def _beat(status: CellStatus) -> None:
+    while True:
+        status.beat.value += 1
+        await asyncio.sleep(BEAT_S)
+
+
+async def _cell(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
                 scenario: str, time_scale: float, ring: FrameRing) -> None:
-    from cellctl.sim.cell import disturbances_for, scenario_trajectory
-    from cellctl.sim.closed_loop import target_area
+    beat = asyncio.create_task(_beat(status), name="beat")
+    try:
+        await _run(ctl, frames, status, settings, scenario, time_scale, ring)
+    finally:
+        beat.cancel()
+
+
+async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
+               scenario: str, time_scale: float, ring: FrameRing) -> None:
+    status.enter("importing the simulation")
+    from cellctl.sim.cell import scenario_process, scenario_trajectory
     from cellctl.sim.scene import TrajectoryScene
     from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
     from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
     from devices.fake_valve import FakeValve
 
+    status.enter("planning the job and starting the valve's Modbus server")
     traj = scenario_trajectory(scenario)
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
     valve = FakeValve(settings.actuator, port=0)
     await valve.start()
-    b0 = traj.beads[0]
-    gain = target_area(b0) * b0.speed_mm_s / b0.nominal_flow
-    process = ProcessSim(gain, settings.actuator.lag_s, settings.actuator.dead_time_s,
-                         aspect=b0.width_mm / b0.height_mm,
-                         disturbances=disturbances_for(scenario, traj)[0],
-                         max_area_mm2=2.0 * target_area(b0))
+    process = scenario_process(settings, scenario, traj)
     scene = TrajectoryScene(traj, raster_mm=settings.camera.fake.raster_mm,
                             margin_mm=footprint_margin_mm(settings.camera),
                             bead_size=process.bead_size)
@@ -217,9 +275,11 @@ async def _cell(ctl: Connection, frames: Connection, progress, settings: Setting
                              lambda now: robot.program_time(now) if robot else t0)
     streamer = _FrameStreamer(camera, RingWriter(ring, frames), settings.camera.read_timeout_s)
     try:
+        status.enter("starting the camera (its render worker)")
         await asyncio.to_thread(camera.start)
         ctl.send(("ready", valve.port, camera.info))
         streamer.start()
+        status.enter("waiting for the daemon to start (idle)")
         message = await asyncio.to_thread(ctl.recv)
         if message[0] != "robot":  # stopped before a job (the daemon did not start)
             ctl.send(("result", process.beads, 0.0))
@@ -232,8 +292,9 @@ async def _cell(ctl: Connection, frames: Connection, progress, settings: Setting
         stop = asyncio.Event()
         watch = ValveWatch(settings.actuator.safe_value)
         robot_run = asyncio.create_task(robot.run(), name="fake robot")
+        status.enter("running the job")
         peers = [asyncio.create_task(_process(process, traj, robot, valve, stop, watch,
-                                              progress), name="process"),
+                                              status.progress), name="process"),
                  asyncio.create_task(_inject(scenario, camera, valve, robot, traj, stop,
                                              time_scale), name="inject")]
         told = asyncio.ensure_future(asyncio.to_thread(ctl.recv))
@@ -244,16 +305,23 @@ async def _cell(ctl: Connection, frames: Connection, progress, settings: Setting
             robot_run.result()  # the robot's task failed: raised, and told to the daemon
         if told not in done:
             ctl.send(("robot_done",))
+        status.enter("waiting for the daemon to shut down (the job is done)")
         await told  # ("stop",): the daemon has shut down
+        status.enter("stopping the robot and the process")
         stop.set()
         for task in (robot_run, job_done):
             task.cancel()
         await asyncio.gather(robot_run, job_done, *peers, return_exceptions=True)
+        status.enter("sending what was laid")
         ctl.send(("result", process.beads, watch.safe_while_laying_s))
     finally:
+        status.enter("stopping the camera's stream")
         streamer.stop()
+        status.enter("stopping the camera (its render worker)")
         await asyncio.to_thread(camera.stop)
+        status.enter("closing the valve's Modbus server")
         await valve.close()
+        status.enter("done")
 
 
 class _FrameStreamer:

@@ -1,4 +1,5 @@
-# The process gain falls 30 % over the job: open loop the width is 0.55 mm RMS off.
+# The process gain falls 30 % over the job: open loop the beads are laid >= 0.35 mm RMS off
+# (tests/test_process.py, the disturbance without feedback), so this bound means something.
 scenario: flow-drift
 expect:
   marks: 210

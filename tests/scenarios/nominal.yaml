@@ -1,10 +1,13 @@
-# The job as planned: 2 layers x 5 beads of 50 mm at 25 mm/s, 7 mm apart.
+# The job as planned: 2 layers x 5 beads of 50 mm at 25 mm/s, 7 mm apart, on a busy machine:
+# both CPUs kept busy by a hog at normal priority while the daemon, the cell's process and
+# its camera run (issue 12). The cell must hold all of it there.
 scenario: nominal
+busy_cpus: 2
 expect:
   marks: 210                 # 21 marks per bead (0, 2.5 ... 50 mm), each a slice or a gap
   min_slices: 200
   width_rms_max_mm: 0.15     # the beads as laid, against the target (open loop drifts nowhere here)
   height_rms_max_mm: 0.15
-  faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT]
+  faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT, CAMERA_FAILED]
   safe_while_laying_max_s: 0.3   # only the first tick of each bead starts from the safe value
   corrections_absent: [fill] # a row at its planned pitch is left alone by the fill correction
