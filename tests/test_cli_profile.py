@@ -120,3 +120,38 @@ def test_console_logs_are_readable():
     get_logger("test").warning("camera_missing", device="D405")
     text = stream.getvalue()
     assert "camera_missing" in text and "D405" in text and not text.startswith("{")
+
+
+def _frame(path, bead: Bead, rng) -> None:
+    K = d405_intrinsics()
+    T = camera_looking_down(0.12)
+    depth = render_depth(Surface([bead]).z, K, T, 848, 480, noise_mm=0.05, rng=rng)
+    write_frame_npz(path, depth, K, T, depth_scale=1e-4)
+
+
+def test_each_path_is_measured_on_its_own(tmp_path, rng, capsys):
+    """Unrelated frames given together read as each does alone (no shape or warm start
+    carries from one file into the next); a directory stays one bead, whatever is beside it."""
+    beads = [Bead("parabolic", 8.5, 3.0), Bead("cosine", 5.5, 2.2),
+             Bead("elliptical", 9.5, 4.0), Bead("parabolic", 6.0, 2.5)]
+    files = [tmp_path / f"bead{i}.npz" for i in range(len(beads))]
+    for path, bead in zip(files, beads, strict=True):
+        _frame(path, bead, rng)
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    for i in range(3):
+        _frame(rec / f"f{i}.npz", Bead("elliptical", 7.0, 3.0), rng)
+    paths = [str(files[0]), str(files[1]), str(rec), str(files[2]), str(files[3])]
+
+    def rows(*args: str) -> list[dict]:
+        assert main(["profile", *args, "--json"]) == 0
+        return _json_lines(capsys.readouterr().out)
+
+    together = rows(*paths)
+    alone = [row for p in paths for row in rows(p)]
+    assert len(together) == len(alone) == 7
+    assert all(r["ok"] for r in together)
+    assert together == alone
+    # and the measurement is right: each frame's own bead
+    for row, bead in zip([together[i] for i in (0, 1, 5, 6)], beads, strict=True):
+        assert abs(row["width_mm"] - bead.width_mm) < 0.3, row["source"]

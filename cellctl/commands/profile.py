@@ -2,8 +2,11 @@
 
 Clouds (.npy/.pcd/.ply, metres, bead frame) are tiled into slices along y; a frame (.npz)
 gives the slice at its roi or at the optical axis; a directory is a sequence of frames in
-name order (a recording). Slices of one input share a learnt bead shape (`profiler.shape:
-auto`). A file that cannot be read is reported and skipped; the others are still measured.
+name order (a recording: one bead). Each PATH is measured on its own: the slices of one
+cloud, or the frames of one directory, share a learnt bead shape (`profiler.shape: auto`),
+but nothing carries from one PATH to the next, so `profile a.npz b.npz` reads each frame as
+`profile a.npz` and `profile b.npz` would. A file that cannot be read is reported and
+skipped; the others are still measured.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
     p = sub.add_parser("profile", parents=[parent], help="measure beads in clouds and frames",
                        description=__doc__)
     p.add_argument("paths", nargs="+", metavar="PATH",
-                   help=".npy/.pcd/.ply cloud, .npz depth frame, or a directory of frames")
+                   help=".npy/.pcd/.ply cloud, .npz depth frame, or a directory of frames "
+                   "(one bead); each PATH is measured on its own")
     p.add_argument("--method", choices=("fit", "gradient"), default=None,
                    help="edge method (default: profiler.method from the configuration)")
     p.add_argument("--slice-mm", type=float, default=None,
@@ -67,31 +71,34 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             failures += _profile_frames(frames, params, correction, args)
             frames.clear()
 
-    for path, kind in expand_paths(args.paths):
-        if kind.startswith("error:"):
-            _report_error(kind.removeprefix("error:"))
-            failures += 1
-            continue
-        if kind == "frame":
-            frames.append(path)
-            continue
+    # one PATH at a time: a directory's frames are one bead, separate files are not (a
+    # shape learnt from one file must not measure the next: issue 13)
+    for raw in args.paths:
+        for path, kind in expand_paths([raw]):
+            if kind.startswith("error:"):
+                _report_error(kind.removeprefix("error:"))
+                failures += 1
+                continue
+            if kind == "frame":
+                frames.append(path)
+                continue
+            try:
+                pts_m = load_cloud(path)
+            except InputError as exc:
+                _report_error(str(exc))
+                failures += 1
+                continue
+            slices = tile_slices(pts_m * 1000.0, params.slice_mm)
+            _emit(str(path), profile_slices(slices, params,
+                                            neighbour_hint_mm=args.neighbour_mm), args.json)
         flush_frames()
-        try:
-            pts_m = load_cloud(path)
-        except InputError as exc:
-            _report_error(str(exc))
-            failures += 1
-            continue
-        slices = tile_slices(pts_m * 1000.0, params.slice_mm)
-        _emit(str(path), profile_slices(slices, params, neighbour_hint_mm=args.neighbour_mm),
-              args.json)
-    flush_frames()
     return 1 if failures else 0
 
 
 def _profile_frames(paths: list[Path], params: ProfilerParams, correction: np.ndarray,
                     args: argparse.Namespace) -> int:
-    """Frames in order, as a bead: a first pass learns the shape, a second measures."""
+    """One PATH's frames in order, as one bead: a first pass learns the shape, a second
+    measures (each frame warm-started from the one before)."""
     from cellctl.profiler.frame import profile_frame
 
     loaded, failures = [], 0
