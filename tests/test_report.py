@@ -16,10 +16,12 @@ from pathlib import Path
 
 import pytest
 from matplotlib.image import imread
+from matplotlib.lines import Line2D
 
 from cellctl.cli import main
-from cellctl.report import UnknownRun, write_report
-from cellctl.store import RunStore
+from cellctl.report import UnknownRun, plots, write_report
+from cellctl.report.data import load_run
+from cellctl.store import RunStore, write_laid
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TARGET_W, TARGET_H = 6.0, 2.0
@@ -189,3 +191,41 @@ def test_an_old_run_without_the_clock_offset_counts_from_the_first_slice(tmp_pat
     assert "times are from the first slice" in page
     # the second fault came 1 s before the last slice, 59 slices (5.9 s) after the first
     assert re.search(r'<td class="num">4\.9</td><td>ACTUATOR_WRITE_FAILED</td>', page)
+
+
+def _gids(fig) -> dict[str, Line2D]:
+    return {line.get_gid(): line for ax in fig.axes for line in ax.lines if line.get_gid()}
+
+
+def test_a_simulated_run_draws_what_was_laid_beside_the_measurement(tmp_path: Path) -> None:
+    db = tmp_path / "runs.sqlite"
+    run_id = build_run(db)
+    laid = [{"bead_id": 1, "layer": 0, "s_mm": 0.5 * i, "width_mm": 5.8 + 0.004 * i,
+             "height_mm": 1.9, "area_mm2": 7.5} for i in range(96)]  # 0 .. 47.5 mm
+    write_laid(db, run_id, laid)
+    data = load_run(db, run_id)
+    assert sorted(data.laid) == [1]
+    (fig,) = plots.bead_profile_figures(data, 0)
+    lines = _gids(fig)
+    assert set(lines) == {"laid-width", "laid-height"}
+    assert list(lines["laid-width"].get_xdata()) == [r["s_mm"] for r in laid]
+    assert list(lines["laid-width"].get_ydata()) == [r["width_mm"] for r in laid]
+    assert set(lines["laid-height"].get_ydata()) == {1.9}
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "laid width (the simulation's truth)" in legend
+    (other,) = plots.bead_profile_figures(data, 1)  # bead 2 has no laid rows: none drawn
+    assert _gids(other) == {}
+    assert "laid width (the simulation's truth)" not in [
+        t.get_text() for t in other.legends[0].get_texts()]
+    page = write_report(db, run_id, tmp_path / "out").read_text(encoding="utf-8")
+    assert "<th>laid</th><td>1 bead, 96 points: what the simulated process laid" in page
+
+
+def test_a_real_run_has_no_laid_lines(report: tuple[Path, int, Path]) -> None:
+    db, run_id, index = report
+    data = load_run(db, run_id)
+    assert data.laid == {}
+    for layer in data.layers:
+        for fig in plots.bead_profile_figures(data, layer):
+            assert _gids(fig) == {}
+    assert "<th>laid</th>" not in index.read_text(encoding="utf-8")

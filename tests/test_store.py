@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 from cellctl.cli import main
-from cellctl.store import RunStore, StoreError, connect, runs
+from cellctl.store import RunStore, StoreError, connect, laid_rows, runs, write_laid
+from cellctl.store.db import MIGRATIONS
 
 WRITER = """
 import sys, time
@@ -149,3 +150,64 @@ def test_a_deferred_slice_is_committed_before_anything_that_refers_to_it(tmp_pat
         assert stored()[-1] == (2, None) and store.slices == 3
     finally:
         other.close()
+
+
+def laid_row(bead: int, s: float, width: float = 6.0) -> dict:
+    return {"bead_id": bead, "layer": bead // 10, "s_mm": s, "width_mm": width,
+            "height_mm": 2.0, "area_mm2": 8.0}
+
+
+def test_laid_rows_round_trip_and_a_rewrite_replaces_them(tmp_path) -> None:
+    db = tmp_path / "runs.sqlite"
+    store = RunStore(db, cell="sim", settings={})
+    store.finish()
+    other = RunStore(db, cell="sim", settings={})  # a second run: its rows stay apart
+    other.finish()
+    rows = [laid_row(10, 0.5 * i, 6.0 + 0.01 * i) for i in range(5)] + [laid_row(21, 0.0)]
+    assert write_laid(db, store.run_id, reversed(rows)) == 6
+    assert write_laid(db, other.run_id, [laid_row(10, 0.0, 9.0)]) == 1
+    got = laid_rows(db, store.run_id)
+    assert got == [{"run_id": store.run_id, **r} for r in rows]  # by bead, then s
+    assert write_laid(db, store.run_id, rows[:2]) == 2  # replaces, never appends
+    assert [r["s_mm"] for r in laid_rows(db, store.run_id)] == [0.0, 0.5]
+    assert [r["width_mm"] for r in laid_rows(db, other.run_id)] == [9.0]
+    assert laid_rows(db, 99) == []
+
+
+def test_laid_rows_that_do_not_fit_are_refused_and_nothing_written(tmp_path) -> None:
+    db = tmp_path / "runs.sqlite"
+    store = RunStore(db, cell="sim", settings={})
+    store.finish()
+    with pytest.raises(StoreError, match="no run 5"):
+        write_laid(db, 5, [laid_row(10, 0.0)])
+    with pytest.raises(ValueError, match=r"laid row 1: missing height_mm"):
+        write_laid(db, store.run_id, [laid_row(10, 0.0), {"bead_id": 10, "layer": 1,
+                                                          "s_mm": 0.5, "width_mm": 6.0,
+                                                          "area_mm2": 8.0}])
+    with pytest.raises(ValueError, match=r"s_mm -1.0 must be a finite arc length >= 0"):
+        write_laid(db, store.run_id, [laid_row(10, -1.0)])
+    write_laid(db, store.run_id, [laid_row(10, 0.0)])
+    with pytest.raises(StoreError, match=r"each \(bead_id, s_mm\) once"):
+        write_laid(db, store.run_id, [laid_row(11, 0.0), laid_row(11, 0.0)])
+    assert [r["bead_id"] for r in laid_rows(db, store.run_id)] == [10]  # rolled back
+
+
+def test_a_version_3_database_is_migrated_and_keeps_its_runs(tmp_path) -> None:
+    db = tmp_path / "old.sqlite"
+    con = sqlite3.connect(db, isolation_level=None)
+    for v in range(3):  # the schema as cellctl wrote it before `laid`
+        con.executescript("BEGIN;" + MIGRATIONS[v] + f"; PRAGMA user_version={v + 1}; COMMIT;")
+    con.execute("INSERT INTO runs (started, state, cell, settings) VALUES "
+                "(1.0, 'finished', 'old', '{}')")
+    con.execute("INSERT INTO slices (run_id, bead_id, layer, idx, s_mm, t, ok) VALUES "
+                "(1, 10, 0, 0, 0.0, 5.0, 1)")
+    con.close()
+    with pytest.raises(sqlite3.OperationalError, match="no such table: laid"):
+        sqlite3.connect(db).execute("SELECT * FROM laid")
+    assert laid_rows(db, 1) == []  # opened, brought up to date
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA user_version").fetchone()[0] == len(MIGRATIONS) == 4
+    assert con.execute("SELECT COUNT(*) FROM slices").fetchone()[0] == 1
+    con.close()
+    assert write_laid(db, 1, [laid_row(10, 0.0)]) == 1
+    assert [(r["id"], r["slices"]) for r in runs(db)] == [(1, 1)]

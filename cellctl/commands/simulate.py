@@ -4,6 +4,8 @@ The daemon's own link, capture pipeline, profiler, control loop, Modbus driver a
 database run against fake devices that speak the real protocols: a fake IRC5 over TCP, a fake
 camera rendering the part the process simulator lays, and a fake valve that is a pymodbus
 server on loopback. It ends with a summary and a report (`cellctl report`, docs/report.md).
+The run database also gets what the process really laid along each bead (table `laid`,
+docs/store.md), which the report draws beside the measurement.
 `--list` names the scenarios, `--open-loop` runs one without feedback, and `--json` prints
 the summary as one object.
 """

@@ -7,6 +7,7 @@ as with real ones. The database is only read.
 
 from __future__ import annotations
 
+import itertools
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from cellctl.store.db import StoreError, connect
 FLOAT_COLUMNS = ("s_mm", "t", "x_mm", "y_mm", "z_mm", "width_mm", "height_mm", "area_mm2",
                  "flow_cmd", "latency_ms", "actuator_latency_ms", "behind_mm")
 INT_COLUMNS = ("bead_id", "layer", "idx", "ok")
+LAID_COLUMNS = ("s_mm", "width_mm", "height_mm", "area_mm2")  # per bead, as float arrays
 TEXT_COLUMNS = ("fill", "reason")
 
 
@@ -74,6 +76,9 @@ class RunData:
     corrections: list[dict[str, Any]]
     faults: list[dict[str, Any]]
     events: list[dict[str, Any]] = field(default_factory=list)
+    # a simulated run's truth (the `laid` table): bead id -> s_mm, width_mm, height_mm and
+    # area_mm2 arrays in arc-length order; empty for a real run
+    laid: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
 
     @property
     def run_id(self) -> int:
@@ -138,7 +143,8 @@ def load_run(path: str | Path, run_id: int) -> RunData:
             corrections=_rows(db, "SELECT * FROM corrections WHERE run_id = ? ORDER BY t",
                               run_id),
             faults=_rows(db, "SELECT * FROM faults WHERE run_id = ? ORDER BY t", run_id),
-            events=_rows(db, "SELECT * FROM events WHERE run_id = ? ORDER BY t", run_id))
+            events=_rows(db, "SELECT * FROM events WHERE run_id = ? ORDER BY t", run_id),
+            laid=_laid(db, run_id))
     finally:
         db.close()
 
@@ -165,6 +171,17 @@ def _slices(db: sqlite3.Connection, run_id: int, beads: list[dict[str, Any]]) ->
         cols[key] = np.array([_num(targets.get(int(b), {}).get(key)) for b in cols["bead_id"]],
                              dtype=float)
     return Slices(cols)
+
+
+def _laid(db: sqlite3.Connection, run_id: int) -> dict[int, dict[str, np.ndarray]]:
+    out: dict[int, dict[str, np.ndarray]] = {}
+    rows = db.execute(f"SELECT bead_id, {', '.join(LAID_COLUMNS)} FROM laid WHERE run_id = ? "
+                      f"ORDER BY bead_id, s_mm", (run_id,)).fetchall()
+    for bead_id, group in itertools.groupby(rows, key=lambda r: r[0]):
+        mine = list(group)
+        out[int(bead_id)] = {c: np.array([_num(r[i + 1]) for r in mine], dtype=float)
+                             for i, c in enumerate(LAID_COLUMNS)}
+    return out
 
 
 def _num(v: Any) -> float:

@@ -95,6 +95,11 @@ def _counts(data: RunData) -> str:
                 for code, (n, folded) in faults.items()) if faults else "")),
             ("flow corrections", len(data.corrections)),
             ("beads", len(data.beads))]
+    if data.laid:  # a simulated run
+        points = sum(len(v["s_mm"]) for v in data.laid.values())
+        beads = f"{len(data.laid)} bead" + ("s" if len(data.laid) != 1 else "")
+        rows.append(("laid", f"{beads}, {points} points: what the simulated process laid "
+                             f"(the pale bands along each bead)"))
     return "<h2>Counts</h2>" + _kv_table(rows)
 
 

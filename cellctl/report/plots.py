@@ -33,6 +33,7 @@ SEVERITY_COLOURS = {"info": "tab:blue", "warning": "orange", "error": "red",
 FILL_COLOURS = {"under": "#4575b4", "normal": "#1a9850", "over": "#d73027",
                 "single": "#b8b8b8", "unknown": "#eeeeee", "failed": "black"}
 BEADS_PER_FIGURE = 12
+LAID_LW, LAID_ALPHA = 4.0, 0.3  # the laid truth: a broad pale band behind the measured dots
 
 
 def save(fig: Figure, path: Path) -> Path:
@@ -103,19 +104,27 @@ def _bead_profiles(data: RunData, layer: int, bead_ids: list[int], page: int,
         ax.set_xlabel("s along the bead (mm)")
     part = f" ({page}/{pages})" if pages > 1 else ""
     fig.suptitle(f"Run {data.run_id}, layer {layer}: width and height along each bead{part}")
-    fig.legend(handles=_bead_legend(unit), loc="outside lower center", ncols=3, fontsize=8,
-               frameon=False)
+    laid = any(b in data.laid for b in bead_ids)
+    fig.legend(handles=_bead_legend(unit, laid), loc="outside lower center", ncols=3,
+               fontsize=8, frameon=False)
     return fig
 
 
 def _bead_axes(ax: Axes, data: RunData, bead_id: int, unit: str) -> Axes:
     """One bead: measured width/height (lines broken at failed slices) against the target,
-    gaps shaded, failed slices as red crosses on the floor, the flow command on a twin axis."""
+    gaps shaded, failed slices as red crosses on the floor, the flow command on a twin axis;
+    in a simulated run what the process laid, as pale bands under the measurement."""
     s = data.slices.where(data.slices["bead_id"] == bead_id)
     s = s.where(np.argsort(s["s_mm"], kind="stable"))
     bead = data.bead(bead_id) or {}
     for lo, hi in _gap_spans(data, bead_id, s):
         ax.axvspan(lo, hi, color=GAP_COLOUR, alpha=0.3, lw=0)
+    laid = data.laid.get(bead_id)
+    if laid is not None:  # a simulated run: what the process laid, under the measurement
+        ax.plot(laid["s_mm"], laid["width_mm"], "-", color=WIDTH_COLOUR, lw=LAID_LW,
+                alpha=LAID_ALPHA, solid_capstyle="butt", gid="laid-width")
+        ax.plot(laid["s_mm"], laid["height_mm"], "-", color=HEIGHT_COLOUR, lw=LAID_LW,
+                alpha=LAID_ALPHA, solid_capstyle="butt", gid="laid-height")
     ax.plot(s["s_mm"], s["width_mm"], ".-", color=WIDTH_COLOUR, lw=1.2, ms=3)
     ax.plot(s["s_mm"], s["height_mm"], ".-", color=HEIGHT_COLOUR, lw=1.2, ms=3)
     for key, colour in (("target_width_mm", WIDTH_COLOUR), ("target_height_mm", HEIGHT_COLOUR)):
@@ -147,8 +156,10 @@ def _profile_top(data: RunData, bead_ids: list[int]) -> float:
     """Room above every width, height and target on the page (bead-end blobs included:
     the operator should see them)."""
     s = data.slices.where(np.isin(data.slices["bead_id"], bead_ids))
+    laid = [data.laid[b][k] for b in bead_ids if b in data.laid
+            for k in ("width_mm", "height_mm")]
     values = np.concatenate([s["width_mm"], s["height_mm"], s["target_width_mm"],
-                             s["target_height_mm"]])
+                             s["target_height_mm"], *laid])
     values = values[np.isfinite(values)]
     return 1.08 * float(values.max()) if values.size and values.max() > 0 else 1.0
 
@@ -173,10 +184,15 @@ def _gap_spans(data: RunData, bead_id: int, s: Slices) -> list[tuple[float, floa
             and g["s_to_mm"] is not None]
 
 
-def _bead_legend(unit: str) -> list[Artist]:
+def _bead_legend(unit: str, laid: bool = False) -> list[Artist]:
     flow = f"flow command ({unit}, right axis)" if unit else "flow command (right axis)"
-    return [Line2D([], [], color=WIDTH_COLOUR, marker=".", label="width"),
-            Line2D([], [], color=HEIGHT_COLOUR, marker=".", label="height"),
+    truth = [Line2D([], [], color=WIDTH_COLOUR, lw=LAID_LW, alpha=LAID_ALPHA,
+                    label="laid width (the simulation's truth)"),
+             Line2D([], [], color=HEIGHT_COLOUR, lw=LAID_LW, alpha=LAID_ALPHA,
+                    label="laid height (the simulation's truth)")] if laid else []
+    return [Line2D([], [], color=WIDTH_COLOUR, marker=".", label="width (measured)"),
+            Line2D([], [], color=HEIGHT_COLOUR, marker=".", label="height (measured)"),
+            *truth,
             Line2D([], [], color="0.3", ls="--", label="target (dashed, same colour)"),
             Line2D([], [], color=FLOW_COLOUR, label=flow),
             Line2D([], [], color=FAILED_COLOUR, marker="x", ls="", label="failed slice"),

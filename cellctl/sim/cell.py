@@ -7,6 +7,7 @@ real time, closed loop.
 - The fake camera renders the laid part.
 - The capture pipeline measures it and the control loop corrects the flow.
 - Every slice goes to the run database.
+- What the process laid goes there too, once the run is over (table `laid`, sim/laid.py).
 
 Scenarios inject what a cell meets: drift, a clog, accelerations and corners, a pitch error,
 a dropped robot link, a camera that stalls, a valve that stops answering.
@@ -31,6 +32,7 @@ from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
 from cellctl.service.daemon import CellDaemon
 from cellctl.sim.cell_process import CellOutcome, CellPeers
+from cellctl.sim.laid import store_laid
 from cellctl.sim.process import BeadRecord, ProcessSim, clog, drift
 from cellctl.store import RunStore
 
@@ -212,6 +214,7 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
                                                  progress, time_scale)
     finally:
         peers.close()
+    store_laid(store.path, store.run_id, traj.beads, outcome.beads)  # the truth, stored
     result = _score(scenario, closed_loop, traj, outcome.beads, daemon, store, wall0)
     result.safe_while_laying_s = outcome.safe_while_laying_s
     result.width_rms_settled_mm = _settled_rms(traj, outcome.beads,

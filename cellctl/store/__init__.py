@@ -1,5 +1,6 @@
 """The run store (SQLite): see db.py and docs/store.md."""
 
-from cellctl.store.db import RunStore, StoreError, connect, runs, slice_rows
+from cellctl.store.db import RunStore, StoreError, connect, laid_rows, runs, slice_rows, write_laid
 
-__all__ = ["RunStore", "StoreError", "connect", "runs", "slice_rows"]
+__all__ = ["RunStore", "StoreError", "connect", "laid_rows", "runs", "slice_rows",
+           "write_laid"]

@@ -17,10 +17,11 @@ old database is brought up to date when opened. The schema is documented in docs
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,8 @@ SLICE_COLUMNS = (
     "speed_mm_s", "behind_mm", "top_z_mm", "turn_deg", "frame", "actuator_latency_ms",
     "own_area_mm2",
 )
+
+LAID_COLUMNS = ("run_id", "bead_id", "layer", "s_mm", "width_mm", "height_mm", "area_mm2")
 
 MIGRATIONS: tuple[str, ...] = (
     # 0 -> 1: the first schema
@@ -102,6 +105,17 @@ MIGRATIONS: tuple[str, ...] = (
         layer INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL
     );
     CREATE INDEX layers_by_run ON layers (run_id, layer);
+    """,
+    # 3 -> 4: what a simulated run's process really laid along each bead (the truth the
+    # measured slices can be compared with); a real run has no rows
+    """
+    CREATE TABLE laid (
+        run_id INTEGER NOT NULL REFERENCES runs(id), bead_id INTEGER NOT NULL,
+        layer INTEGER NOT NULL,
+        s_mm REAL NOT NULL,              -- arc length along the bead, as slices.s_mm
+        width_mm REAL, height_mm REAL, area_mm2 REAL,
+        PRIMARY KEY (run_id, bead_id, s_mm)
+    );
     """,
 )
 
@@ -294,6 +308,56 @@ def runs(path: str | Path) -> list[dict[str, Any]]:
             "(SELECT COUNT(*) FROM gaps g WHERE g.run_id = r.id) AS gaps, "
             "(SELECT COUNT(*) FROM faults f WHERE f.run_id = r.id) AS faults "
             "FROM runs r ORDER BY r.id DESC")]
+    finally:
+        db.close()
+
+
+def write_laid(path: str | Path, run_id: int, rows: Iterable[dict[str, Any]]) -> int:
+    """Replace run `run_id`'s `laid` rows with `rows` (each with every LAID_COLUMNS key but
+    run_id), in one transaction; returns how many. A simulated run's truth is known only once
+    its process has finished, after the daemon closed its RunStore, so this opens the
+    database itself."""
+    values = [_laid_values(run_id, i, row) for i, row in enumerate(rows)]
+    db = connect(path)
+    try:
+        if db.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone() is None:
+            raise StoreError(f"{path}: no run {run_id} to write what was laid into")
+        # an explicit transaction: the connection is in autocommit mode, where `with db:`
+        # would commit the DELETE and each INSERT on its own
+        db.execute("BEGIN")
+        try:
+            db.execute("DELETE FROM laid WHERE run_id = ?", (run_id,))
+            db.executemany(f"INSERT INTO laid ({', '.join(LAID_COLUMNS)}) VALUES "
+                           f"({', '.join('?' * len(LAID_COLUMNS))})", values)
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        db.execute("COMMIT")
+    except sqlite3.IntegrityError as exc:
+        raise StoreError(f"{path}: run {run_id}'s laid rows do not fit ({exc}); each "
+                         f"(bead_id, s_mm) once") from None
+    finally:
+        db.close()
+    return len(values)
+
+
+def _laid_values(run_id: int, i: int, row: dict[str, Any]) -> tuple[Any, ...]:
+    missing = [c for c in LAID_COLUMNS[1:] if c not in row]
+    if missing:
+        raise ValueError(f"laid row {i}: missing {', '.join(missing)}; a row needs "
+                         f"{', '.join(LAID_COLUMNS[1:])}")
+    s = row["s_mm"]
+    if not (isinstance(s, (int, float)) and math.isfinite(s) and s >= 0):
+        raise ValueError(f"laid row {i}: s_mm {s!r} must be a finite arc length >= 0 (mm)")
+    return (run_id, *(row[c] for c in LAID_COLUMNS[1:]))
+
+
+def laid_rows(path: str | Path, run_id: int) -> list[dict[str, Any]]:
+    """Run `run_id`'s laid rows, by bead and arc length (none for a real run)."""
+    db = connect(path)
+    try:
+        return [dict(r) for r in db.execute(
+            "SELECT * FROM laid WHERE run_id = ? ORDER BY bead_id, s_mm", (run_id,))]
     finally:
         db.close()
 
