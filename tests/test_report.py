@@ -219,6 +219,18 @@ def test_a_simulated_run_draws_what_was_laid_beside_the_measurement(tmp_path: Pa
         t.get_text() for t in other.legends[0].get_texts()]
     page = write_report(db, run_id, tmp_path / "out").read_text(encoding="utf-8")
     assert "<th>laid</th><td>1 bead, 96 points: what the simulated process laid" in page
+    # measured minus laid: bead 1's ok slices a bead width (6 mm) in from each end of the
+    # 47.5 mm laid, where laid width is 5.8 + 0.008 s and measured 6.0, height 1.9 and 2.0
+    s = [2.5 * i for i in range(SLICES_PER_BEAD) if i != 5 and 6.0 <= 2.5 * i <= 41.5]
+    dw = [6.0 - (5.8 + 0.008 * x) for x in s]
+    row = re.search(r'<tr data-laid-layer="0">(.*?)</tr>', page, re.S)
+    assert row and f'<td class="num">{len(s)}</td>' in row.group(1)
+    cells = dict(re.findall(r'class="num ([a-z-]+)">([^<]*)<', row.group(1)))
+    assert float(cells["width-mean"]) == pytest.approx(sum(dw) / len(dw), abs=5e-4)
+    assert float(cells["width-rms"]) == pytest.approx(
+        math.sqrt(sum(e * e for e in dw) / len(dw)), abs=5e-4)
+    assert float(cells["height-mean"]) == float(cells["height-rms"]) == pytest.approx(0.1)
+    assert 'data-laid-layer="1"' not in page  # nothing laid was stored for layer 1
 
 
 def test_a_real_run_has_no_laid_lines(report: tuple[Path, int, Path]) -> None:
@@ -228,4 +240,5 @@ def test_a_real_run_has_no_laid_lines(report: tuple[Path, int, Path]) -> None:
     for layer in data.layers:
         for fig in plots.bead_profile_figures(data, layer):
             assert _gids(fig) == {}
-    assert "<th>laid</th>" not in index.read_text(encoding="utf-8")
+    page = index.read_text(encoding="utf-8")
+    assert "<th>laid</th>" not in page and 'id="laid"' not in page

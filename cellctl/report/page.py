@@ -13,7 +13,7 @@ import time
 from collections import Counter
 
 from cellctl.report.data import RunData
-from cellctl.report.summary import LayerSummary, fault_counts, layer_summaries
+from cellctl.report.summary import LaidSummary, LayerSummary, fault_counts, laid_summaries, layer_summaries
 
 STYLE = """
 body { font-family: sans-serif; margin: 1.5em; color: #222; max-width: 1300px; }
@@ -55,6 +55,8 @@ def render(data: RunData, images: list[tuple[str, str]]) -> str:
         parts.append("<p class=\"empty\">This run has no slices: nothing was measured.</p>")
     else:
         parts.append(_layer_table(layer_summaries(data)))
+        if data.laid:
+            parts.append(_laid_table(laid_summaries(data)))
     parts.append(_images(images))
     parts.append(_fault_table(data))
     parts.append(f"<p><small>Read from {esc(data.path)}. Times are local "
@@ -132,6 +134,22 @@ def _layer_table(layers: list[LayerSummary]) -> str:
     return ("<h2>Per layer, measured against the bead targets</h2>"
             "<p>Every measured slice counts (bead starts included); failed slices do not.</p>"
             f"<table id=\"layers\">{head}{body}</table>")
+
+
+def _laid_table(layers: list[LaidSummary]) -> str:
+    head = ("<tr><th>layer</th><th>slices</th><th>width mean (mm)</th><th>width RMS (mm)</th>"
+            "<th>height mean (mm)</th><th>height RMS (mm)</th></tr>")
+    body = "".join(
+        f"<tr data-laid-layer=\"{x.layer}\"><td class=\"num\">{x.layer}</td>"
+        f"<td class=\"num\">{x.slices}</td>"
+        f"<td class=\"num width-mean\">{mm(x.width_mean_mm)}</td>"
+        f"<td class=\"num width-rms\">{mm(x.width_rms_mm)}</td>"
+        f"<td class=\"num height-mean\">{mm(x.height_mean_mm)}</td>"
+        f"<td class=\"num height-rms\">{mm(x.height_rms_mm)}</td></tr>" for x in layers)
+    return ("<h2>Per layer, measured against what was laid (simulated run)</h2>"
+            "<p>Each measured slice minus what the process laid at its arc length, a bead "
+            "width in from each end: the measurement's own error.</p>"
+            f"<table id=\"laid\">{head}{body}</table>")
 
 
 def _images(images: list[tuple[str, str]]) -> str:

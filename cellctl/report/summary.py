@@ -54,6 +54,51 @@ def layer_summaries(data: RunData) -> list[LayerSummary]:
     return out
 
 
+@dataclass(frozen=True)
+class LaidSummary:
+    """A simulated layer's measured slices against what its process laid at the same arc
+    length: the measurement's own error, with the bead's flow taken out."""
+
+    layer: int
+    slices: int  # measured slices compared (a bead width in from each end)
+    width_mean_mm: float  # measured minus laid; NaN when nothing was compared
+    width_rms_mm: float
+    height_mean_mm: float
+    height_rms_mm: float
+
+
+def mean(values: np.ndarray) -> float:
+    v = values[np.isfinite(values)]
+    return float(np.mean(v)) if v.size else float("nan")
+
+
+def laid_summaries(data: RunData) -> list[LaidSummary]:
+    """Per layer with laid rows: every measured slice of a laid bead, a bead width (its
+    target, when it has one) in from each end of what was laid, minus the laid width and
+    height there. The ends are left out as in the issue's figures: the start builds up and
+    the end is the blob where the tool stops, where a 2.5 mm slice and a 0.5 mm row differ."""
+    out = []
+    for layer in data.layers:
+        dw, dh = [], []
+        for bead_id in data.bead_ids(layer):
+            laid = data.laid.get(bead_id)
+            if laid is None or not len(laid["s_mm"]):
+                continue
+            s = data.slices.where((data.slices["bead_id"] == bead_id) & data.slices.ok)
+            margin = np.nan_to_num(s["target_width_mm"], nan=0.0)
+            keep = (s["s_mm"] >= margin) & (s["s_mm"] <= laid["s_mm"][-1] - margin)
+            at = s["s_mm"][keep]
+            dw.append(s["width_mm"][keep] - np.interp(at, laid["s_mm"], laid["width_mm"]))
+            dh.append(s["height_mm"][keep] - np.interp(at, laid["s_mm"], laid["height_mm"]))
+        if not dw:
+            continue
+        w, h = np.concatenate(dw), np.concatenate(dh)
+        out.append(LaidSummary(layer=layer, slices=int(np.isfinite(w).sum()),
+                               width_mean_mm=mean(w), width_rms_mm=rms(w),
+                               height_mean_mm=mean(h), height_rms_mm=rms(h)))
+    return out
+
+
 def fault_counts(data: RunData) -> dict[str, tuple[int, int]]:
     """Per code: the faults logged and the identical repeats folded into them (a repeat
     within the fault log's window is counted on the next row, not stored as its own).
