@@ -47,7 +47,12 @@ camera:
     seed: 0
     render_process: false     # true: render in a worker process (cellctl simulate turns it on)
     render_priority: normal   # idle: the worker renders only on spare CPU (the latency benchmark)
-    render_priority: normal   # idle: the worker renders only on spare CPU (the latency benchmark)
+    sensor: model             # model: exact render + sensor model; stereo: IR pair + StereoSGBM
+    stereo_block: 5           # stereo: matcher block, 5 or 7 px
+    stereo_near_m: 0.08       # stereo: depth range the matcher searches
+    stereo_far_m: 0.20
+    stereo_texture_mm: 0.4    # stereo: surface texture feature size
+    stereo_ir_noise: 2.0      # stereo: IR image noise, grey levels RMS
   realsense:            # camera.driver: realsense only (docs/realsense.md)
     serial: null
     visual_preset: null

@@ -9,9 +9,11 @@ exposure on the PC's monotonic clock and a frame counter. Each frame:
 3. the camera pose is the true tool pose there times the mount as built: the configured
    one, off by `camera.fake.mount_error_*` (a mount the calipers got wrong, for the plane
    calibration to find), and without `camera.plane_correction` (that corrects an estimate);
-4. the height map is ray cast (cellctl.sim.heightmap_render) and the sensor model adds what a
-   real sensor does (range noise, quantisation, edge smoothing, the second viewpoint's
-   shadow, dropped pixels: cellctl.sim.sensor_model);
+4. the frame sensor (`camera.fake.sensor`) makes the depth: `model` ray casts the height map
+   (cellctl.sim.heightmap_render) and the sensor model adds what a real sensor does (range
+   noise, quantisation, edge smoothing, the second viewpoint's shadow, dropped pixels:
+   cellctl.sim.sensor_model); `stereo` renders the two IR views and matches them with
+   OpenCV's StereoSGBM (cellctl.sim.stereo), ~10x the cost;
 5. the stamp it reports carries `camera.fake.timestamp_jitter_ms` of error, and a share
    `camera.fake.drop_frames` of frames is lost (the counter skips, as a device's does).
 
@@ -25,15 +27,18 @@ import dataclasses
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from cellctl.capture.mount import CameraMount, tool_camera_transform
 from cellctl.config.schema import CameraSection
 from cellctl.sim.depth_render import d405_intrinsics, sr300_intrinsics
+from cellctl.sim.heightmap import HeightMap
 from cellctl.sim.heightmap_render import HeightMapRenderer
 from cellctl.sim.scene import TrajectoryScene
 from cellctl.sim.sensor_model import SensorModel, sensor_model_for
+from cellctl.sim.stereo import StereoParams, StereoSensor
 from devices.camera import CameraError, CameraFrame, CameraInfo, CameraTimeout
 
 SceneClock = Callable[[float], float]  # PC time (time.monotonic) -> trajectory time
@@ -54,6 +59,49 @@ def sensor_for(camera: CameraSection) -> SensorModel:
         "edge_blur_px": fake.edge_blur_px, "shadow_side": fake.shadow_side,
         "dropout": fake.dropout}.items() if v is not None}
     return dataclasses.replace(preset, **changes)
+
+
+class FrameSensor(Protocol):
+    """What makes a depth frame of the scene: the uint16 frame (units of depth_scale_m,
+    0 = invalid) the camera at T_world_camera (metres) delivers."""
+
+    depth_scale_m: float
+
+    def frame(self, hm: HeightMap, T_world_camera: np.ndarray, rng: np.random.Generator, *,
+              out: np.ndarray | None = None) -> np.ndarray: ...
+
+
+class ModelSensor:
+    """The exact render through the sensor model (`camera.fake.sensor: model`)."""
+
+    def __init__(self, K: np.ndarray, width: int, height: int, model: SensorModel) -> None:
+        self.K = K
+        self.model = model
+        self.depth_scale_m = model.depth_scale_m
+        self.renderer = HeightMapRenderer(K, width, height)
+        self._depth_m = np.empty((height, width), np.float32)  # scratch, reused
+
+    def frame(self, hm: HeightMap, T_world_camera: np.ndarray, rng: np.random.Generator, *,
+              out: np.ndarray | None = None) -> np.ndarray:
+        depth_m = self.renderer.render(hm, T_world_camera, out=self._depth_m)
+        return self.model.apply(depth_m, self.K, rng, out=out)
+
+
+def stereo_params_for(camera: CameraSection) -> StereoParams:
+    """The D405's stereo pair (its baseline from the model preset) with the config's matcher."""
+    fake = camera.fake
+    return StereoParams(baseline_mm=sensor_model_for(camera.model).shadow_baseline_mm,
+                        block=fake.stereo_block, near_m=fake.stereo_near_m,
+                        far_m=fake.stereo_far_m, depth_scale_m=camera.depth_units_m,
+                        texture_mm=fake.stereo_texture_mm, ir_noise=fake.stereo_ir_noise)
+
+
+def frame_sensor_for(camera: CameraSection) -> FrameSensor:
+    """The configured frame sensor (`camera.fake.sensor`), for the camera's K and size."""
+    K = fake_intrinsics(camera)
+    if camera.fake.sensor == "stereo":
+        return StereoSensor(K, camera.width, camera.height, stereo_params_for(camera))
+    return ModelSensor(K, camera.width, camera.height, sensor_for(camera))
 
 
 def footprint_margin_mm(camera: CameraSection, lift_mm: float = 10.0) -> float:
@@ -79,11 +127,9 @@ class FakeDepthCamera:
         self.T_mount_error = tool_camera_transform(camera.fake.mount_error_mm,
                                                    camera.fake.mount_error_deg)
         self.K = fake_intrinsics(camera)
-        self.sensor = sensor_for(camera)
-        self.renderer = HeightMapRenderer(self.K, camera.width, camera.height)
-        # the float render is scratch, reused; the uint16 frame is new each time: the loop
-        # (and a recorder) may still hold the previous one
-        self._depth_m = np.empty((camera.height, camera.width), np.float32)
+        # the uint16 frame is new each time: the loop (and a recorder) may still hold the
+        # previous one
+        self.sensor = frame_sensor_for(camera)
         self._now = now
         self._rng = np.random.default_rng(camera.fake.seed)
         self._info = CameraInfo(f"fake {camera.model.upper()}", "sim", camera.width,
@@ -170,8 +216,7 @@ class FakeDepthCamera:
         if self._worker is not None:
             depth = self._worker.render(T, int(self._rng.integers(2**63)))
         else:
-            depth_m = self.renderer.render(self.scene.height_map, T, out=self._depth_m)
-            depth = self.sensor.apply(depth_m, self.K, self._rng)
+            depth = self.sensor.frame(self.scene.height_map, T, self._rng)
         self.rendered += 1
         stamp = exposure + 1e-3 * self.cfg.fake.timestamp_jitter_ms * self._rng.standard_normal()
         return CameraFrame(depth, self.sensor.depth_scale_m, stamp, self._counter, self._now(),

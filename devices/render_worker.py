@@ -4,13 +4,14 @@ Rendering a frame of the simulated part costs ~7 ms of numpy and OpenCV, most of
 90 fps. In the daemon's process that work holds the GIL in pieces and delays the daemon's
 own loop: the simulation would measure itself, not the daemon. A real camera driver only
 copies a finished frame. So the scene's height map lives in shared memory, painted by the
-simulation where it runs, and a worker process renders it and applies the sensor model into
-a second shared buffer. A frame is one small message each way over a pipe; painting and
-rendering still alternate (the camera thread waits for the worker), so the worker never sees
-a half-painted map. The worker runs at normal priority by default: under a busy machine an idle
-one (SCHED_IDLE) was starved outright, its frames stopped and the camera failed ("did not
-answer"), which no real camera does; `camera.fake.render_priority: idle` keeps the old
-behaviour for the latency benchmark (`give_way`).
+simulation where it runs, and a worker process renders it through the configured frame
+sensor (the sensor model, or the stereo pair and its matcher) into a second shared buffer. A
+frame is one small message each way over a pipe; painting and rendering still alternate (the
+camera thread waits for the worker), so the worker never sees a half-painted map. The worker
+runs at normal priority by default: under a busy machine an idle one (SCHED_IDLE) was
+starved outright, its frames stopped and the camera failed ("did not answer"), which no real
+camera does; `camera.fake.render_priority: idle` keeps the old behaviour for the latency
+benchmark (`give_way`).
 """
 
 from __future__ import annotations
@@ -127,20 +128,15 @@ def give_way() -> None:
 
 def _render_loop(conn: Connection, camera: CameraSection, hm: HeightMap,
                  out_shm: SharedMemory) -> None:
-    from cellctl.sim.heightmap_render import HeightMapRenderer
-    from devices.fake_camera import fake_intrinsics, sensor_for
+    from devices.fake_camera import frame_sensor_for
 
     out = np.ndarray((camera.height, camera.width), np.uint16, buffer=out_shm.buf)
-    K = fake_intrinsics(camera)
-    renderer = HeightMapRenderer(K, camera.width, camera.height)
-    sensor = sensor_for(camera)
-    depth_m = np.empty((camera.height, camera.width), np.float32)
+    sensor = frame_sensor_for(camera)
     conn.send("ready")
     while (request := conn.recv()) is not None:
         T, seed = request
         try:
-            renderer.render(hm, T, out=depth_m)
-            sensor.apply(depth_m, K, np.random.default_rng(seed), out=out)
+            sensor.frame(hm, T, np.random.default_rng(seed), out=out)
             conn.send("done")
         except Exception as exc:  # the parent raises it as a CameraError
             conn.send(f"{type(exc).__name__}: {exc}")

@@ -91,6 +91,27 @@ class FakeCameraSection(_Section):
         "(the camera keeps its frame rate on a busy machine); idle (SCHED_IDLE) renders only "
         "on time nothing else wants, so a benchmark that gives the daemon the machine measures "
         "the daemon and not the rendering (benchmarks/daemon_latency.py)")
+    sensor: Literal["model", "stereo"] = Field(
+        "model", description="model: the exact render through the sensor model (~3 ms a "
+        "frame); stereo: both IR views rendered and matched by OpenCV's StereoSGBM (~10x the "
+        "cost: benchmarks/stereo_camera.py); D405 only")
+    stereo_block: Literal[5, 7] = Field(5, description="stereo: the matcher's block, px")
+    stereo_near_m: float = Field(0.08, ge=0.07, le=1.0, description="stereo: the nearest depth "
+                                 "the matcher searches (D405 min-Z 7 cm)")
+    stereo_far_m: float = Field(0.20, gt=0.07, le=2.0, description="stereo: the farthest depth "
+                                "the matcher searches (a wider range costs search time)")
+    stereo_texture_mm: float = Field(0.4, ge=0.05, le=5.0, description="stereo: the surface "
+                                     "texture's feature size (what the matcher matches)")
+    stereo_ir_noise: float = Field(2.0, ge=0.0, le=50.0, description="stereo: IR image noise, "
+                                   "grey levels RMS (of 255)")
+
+    @model_validator(mode="after")
+    def _stereo_range(self) -> FakeCameraSection:
+        if not self.stereo_far_m > self.stereo_near_m:
+            raise KeyedError(("camera", "fake", "stereo_far_m"), (
+                f"stereo_far_m ({self.stereo_far_m:g}) must be above stereo_near_m "
+                f"({self.stereo_near_m:g})"))
+        return self
 
 
 class RealSenseSection(_Section):
@@ -130,6 +151,15 @@ class CameraSection(_Section):
         description="rigid 4x4 applied after T_world_camera so z=0 is the substrate "
         "(printed by `cellctl calibrate plane`)",
     )
+
+    @model_validator(mode="after")
+    def _stereo_is_a_d405(self) -> CameraSection:
+        if self.fake.sensor == "stereo" and self.model != "d405":
+            raise KeyedError(("camera", "fake", "sensor"), (
+                f"sensor: stereo models a passive stereo camera (the D405); camera.model "
+                f"{self.model} is not one (the SR300 is coded light). Allowed: sensor: model "
+                f"with camera.model {self.model}, or camera.model: d405"))
+        return self
 
     @field_validator("plane_correction")
     @classmethod
