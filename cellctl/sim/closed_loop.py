@@ -39,11 +39,10 @@ from cellctl.link.pose_buffer import PoseSample
 from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, LayerStart, Message
 from cellctl.link.server import pose_state
 from cellctl.sim.capture_sim import camera_info_for
-from cellctl.sim.heightmap_render import HeightMapRenderer
 from cellctl.sim.process import AREA_FACTOR, ProcessSim
 from cellctl.sim.scene import TrajectoryScene
 from devices.camera import CameraFrame
-from devices.fake_camera import fake_intrinsics, footprint_margin_mm, sensor_for
+from devices.fake_camera import fake_intrinsics, footprint_margin_mm, frame_sensor_for
 
 LATENCY_S = 0.0005
 FRAME_DELAY_S = 0.008
@@ -89,9 +88,7 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
     K = fake_intrinsics(cam)
     info = camera_info_for(settings, K)
     mount = CameraMount(settings.camera)
-    sensor = sensor_for(cam)
-    renderer = HeightMapRenderer(K, cam.width, cam.height)
-    depth_buf = np.empty((cam.height, cam.width), np.float32)
+    sensor = frame_sensor_for(cam)  # camera.fake.sensor: the model or the stereo pair
 
     scene = TrajectoryScene(traj, raster_mm=cam.fake.raster_mm,
                             margin_mm=footprint_margin_mm(cam), bead_size=process.bead_size,
@@ -170,8 +167,7 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
             scene.advance_to(next_frame)
             pos, quat = scene.tool_at(next_frame)
             T = mount.uncorrected(pos, quat)
-            depth_m = renderer.render(scene.height_map, T, out=depth_buf)
-            depth = sensor.apply(depth_m, K, rng)
+            depth = sensor.frame(scene.height_map, T, rng)
             result.frames += 1
             waiting.append(CameraFrame(depth, sensor.depth_scale_m, next_frame, result.frames,
                                        next_frame + FRAME_DELAY_S, next_frame))
