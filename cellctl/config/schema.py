@@ -93,7 +93,7 @@ class FakeCameraSection(_Section):
         "the daemon and not the rendering (benchmarks/daemon_latency.py)")
     sensor: Literal["model", "stereo"] = Field(
         "model", description="model: the exact render through the sensor model (~3 ms a "
-        "frame); stereo: both IR views rendered and matched by OpenCV's StereoSGBM (~10x the "
+        "frame); stereo: both IR views rendered and matched by OpenCV's StereoSGBM (~13x the "
         "cost: benchmarks/stereo_camera.py); D405 only")
     stereo_block: Literal[5, 7] = Field(5, description="stereo: the matcher's block, px")
     stereo_near_m: float = Field(0.08, ge=0.07, le=1.0, description="stereo: the nearest depth "

@@ -14,7 +14,7 @@ other sees something unrelated, which is what makes occlusion holes.
   (x, y), as if printed from above: on a steep flank it stretches, as paint laid on would.
 - shading: Lambertian, the light at the camera (a point source at `light_mm`; ambient light
   from the camera's side is the D405's working condition), n from the height raster's
-  gradient at the point (central differences over one cell) so both views shade alike;
+  gradient at the point (one cell ahead in x and y) so both views shade alike;
   no 1/r^2 falloff (under 3 % across a bead at 10 cm).
 - noise: additive, given by the caller (grey levels), then rounded and clipped to uint8.
 Pixels without a surface (NaN depth) are black.
@@ -115,21 +115,26 @@ class IrRenderer:
             cv2.add(b[name], float(c[axis]), dst=b[name])
         x, y, z = b["x"], b["y"], b["z"]
         albedo = texture.sample(x, y, b["albedo"])
-        # the height raster's gradient at the point: central differences over one cell
+        # the height raster's gradient at the point: one cell ahead in x and in y against
+        # the hit's own height (the hit solves z = h(x, y); a half-cell lag is invisible in
+        # shading, and two remaps are ~6 ms a view cheaper than central differences)
         res = hm.resolution_mm
         ox, oy = hm.origin_mm
-        cv2.subtract(x, ox, dst=b["mx"])
-        cv2.multiply(b["mx"], 1.0 / res, dst=b["mx"])
-        cv2.subtract(y, oy, dst=b["my"])
-        cv2.multiply(b["my"], 1.0 / res, dst=b["my"])
+        mx, my = b["mx"], b["my"]
+        cv2.subtract(x, ox, dst=mx)
+        cv2.multiply(mx, 1.0 / res, dst=mx)
+        cv2.subtract(y, oy, dst=my)
+        cv2.multiply(my, 1.0 / res, dst=my)
         heights = hm.heights_mm
-        for g, (dx, dy) in (("gx", (1.0, 0.0)), ("gy", (0.0, 1.0))):
-            lo = cv2.remap(heights, b["mx"] - dx, b["my"] - dy, cv2.INTER_LINEAR, dst=b["a"],
-                           borderMode=cv2.BORDER_REPLICATE)
-            hi = cv2.remap(heights, b["mx"] + dx, b["my"] + dy, cv2.INTER_LINEAR, dst=b["b"],
-                           borderMode=cv2.BORDER_REPLICATE)
-            cv2.subtract(hi, lo, dst=b[g])
-            cv2.multiply(b[g], 0.5 / res, dst=b[g])
+        cv2.add(mx, 1.0, dst=b["a"])
+        cv2.remap(heights, b["a"], my, cv2.INTER_LINEAR, dst=b["gx"],
+                  borderMode=cv2.BORDER_REPLICATE)
+        cv2.add(my, 1.0, dst=b["a"])
+        cv2.remap(heights, mx, b["a"], cv2.INTER_LINEAR, dst=b["gy"],
+                  borderMode=cv2.BORDER_REPLICATE)
+        for g in (b["gx"], b["gy"]):
+            cv2.subtract(g, z, dst=g)
+            cv2.multiply(g, 1.0 / res, dst=g)
         gx, gy = b["gx"], b["gy"]
         # n . l with n ~ (-gx, -gy, 1) and l ~ light - point, both normalised
         lx, ly, lz = b["lx"], b["ly"], b["lz"]

@@ -25,11 +25,11 @@ Matcher choices (OpenCV's documented recommendations, as a D4xx's own block matc
 - preFilterCap 31 (the x-derivative prefilter's clip).
 The search covers the configured depth range: minDisparity = floor(f B / far) and
 numDisparities the multiple of 16 reaching ceil(f B / near).
-Measured (benchmarks/stereo_camera.py, one core of this 2-core VM, 848x480): 84-118 ms a
-frame (block 5 or 7), half of it SGBM and half the two views, against 7 ms for the sensor
-model: 8-12 fps, not the camera's 90, so the model stays the fake camera's default. A flat
-plate reads within ~0.25 px of disparity (SGBM's sub-pixel estimate locks towards whole
-pixels: 0.2-0.5 mm at 9-14 cm; tests/test_stereo.py).
+Measured (benchmarks/stereo_camera.py, one core of this 2-core VM, 848x480): 92-102 ms a
+frame median (block 5 or 7): SGBM 49-59 ms, the two views 33-40 ms. The sensor model takes
+7 ms. That is 10-11 fps, not the camera's 90, so the model stays the fake camera's default.
+A flat plate reads within ~0.25 px of disparity: SGBM's sub-pixel estimate locks towards
+whole pixels, 0.2-0.5 mm at 9-14 cm (tests/test_stereo.py).
 """
 
 from __future__ import annotations
