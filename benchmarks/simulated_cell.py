@@ -3,7 +3,9 @@ loop beside it: one row each, the figures `cellctl simulate SCENARIO --json` pri
 
 Targets (issue 6): the 2-layer, 10-bead job in <= 60 s here; every mark of the job a slice
 or a gap in every scenario. The width figures are the truth the process laid against the
-job's target (the "settled" one leaves out the second after each edge of a disturbance).
+job's target (the "settled" one leaves out the second after each edge of a disturbance),
+a bead width in from each end; the ends they leave out are scored beside them (issue 14):
+start / end = mean |laid width - target| over each bead's first / last bead width.
 Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
 """
 
@@ -29,6 +31,7 @@ def _row(name: str, d: dict) -> str:
     faults = ", ".join(f"{k} x{v}" if v > 1 else k for k, v in sorted(d["faults"].items()))
     return (f"| {name} | {d['slices']} / {d['gaps']} | {d['width_rms_error_mm']} / "
             f"{d['width_max_abs_error_mm']} | {d['width_rms_settled_mm']} | "
+            f"{d['width_start_error_mm']} / {d['width_end_error_mm']} | "
             f"{d['height_rms_error_mm']} | {d['safe_while_laying_s']} | {d['latency_p99_ms']} | "
             f"{d['wall_s']} | {faults} |")
 
@@ -37,8 +40,9 @@ def main() -> int:
     configure_logging("json", "error")
     print(f"== the simulated cell, every scenario, {machine()}")
     print("| scenario | slices / gap marks | width RMS / max mm | settled width RMS mm | "
-          "height RMS mm | valve safe while laying s | latency p99 ms | wall s | faults |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "width start / end error mm | height RMS mm | valve safe while laying s | "
+          "latency p99 ms | wall s | faults |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, closed in [(s, True) for s in SCENARIOS] + [("flow-drift", False)]:

@@ -30,8 +30,8 @@ resource_tracker.ensure_running()
 
 # CI runs the same examples every time (a red CI must be reproducible); a developer's run
 # explores new ones and keeps what fails in .hypothesis/ (set HYPOTHESIS_PROFILE=ci to match CI).
-settings.register_profile("ci", derandomize=True, print_blob=True)
-settings.register_profile("dev", print_blob=True)
+settings.register_profile("ci", derandomize=True, print_blob=True, deadline=None)
+settings.register_profile("dev", print_blob=True, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
 

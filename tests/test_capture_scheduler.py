@@ -141,3 +141,22 @@ def test_poses_stamped_before_the_bead_end_but_arriving_after_it_still_count() -
     gaps = sched.take_gaps()
     assert [(g.first_index, g.last_index) for g in gaps] == [(0, 8)]
     assert sched.counters.marks == 9
+
+
+def test_a_pose_stall_across_the_bead_end_is_a_gap_not_a_lost_mark() -> None:
+    """The robot's pose ticks stall for the bead's last 0.2 s (a busy controller or PC), and
+    the next pose is stamped past the end: the path stops at 16 mm of 20, and the marks the
+    nozzle went past unseen are counted as a `pose_gap`, not lost (neither slice nor gap)."""
+    sched, buffer, clock = _scheduler()
+    for i in range(500):
+        _pose(buffer, clock, i, 0.0)
+    sched.bead_start(BeadInfo(1, 0, 6.0, 2.0), 500 / 250.0)
+    for i in range(500, 701):  # 20 mm/s to y = 16 mm, then nothing until after the end
+        _pose(buffer, clock, i, 20.0 * (i - 500) / 250.0)
+    sched.bead_end(1, 750 / 250.0)
+    _pose(buffer, clock, 760, 21.0)  # after the end: not the bead's
+    sched.finish()
+    gaps = sched.take_gaps()
+    assert [(g.first_index, g.last_index, g.reason) for g in gaps] == [
+        (0, 6, GapReason.BEAD_END), (7, 8, GapReason.POSE_GAP)]  # 17.5 and 20 mm: unseen
+    assert sched.counters.marks == 9 == sched.counters.gap_marks

@@ -130,3 +130,27 @@ def test_marks_near_a_corner_say_how_much_the_path_turns_there() -> None:
     assert turn[17.5] > 20.0 and turn[22.5] > 20.0  # within reach of the corner
     assert turn[15.0] == pytest.approx(0.0, abs=1e-6) and turn[25.0] == pytest.approx(0.0, abs=1e-6)
     assert turn[0.0] == 0.0 and turn[40.0] == 0.0  # the ends
+
+
+def test_a_pose_stall_across_the_end_still_counts_the_last_marks() -> None:
+    """The robot's pose ticks stalled for the last 80 ms of the bead (a busy controller or
+    PC): its last pose before the end lies 2 mm short, the next is stamped past the end. At
+    its last speed the nozzle went on 2 mm, so the marks to 50 mm are made (they were lost:
+    neither a slice nor a gap), placed at the path's end for the scheduler to count."""
+    track = BeadTrack(INFO, 100.0, 2.5)
+    t, pos = line(speed=25.0, seconds=1.92)  # to 48 mm; the end is at 2.0 s, 50 mm
+    marks = feed(track, t, pos)
+    track.end(102.0)
+    marks += track.new_marks()
+    assert [m.index for m in marks] == list(range(20))  # to 47.5: the path stops at 48
+    assert track.reckon_end() == pytest.approx(2.0)
+    marks += track.new_marks()
+    assert [m.index for m in marks] == list(range(21)) and track.marks_total() == 21
+    np.testing.assert_allclose(marks[-1].position_mm, [0.0, 48.0, 2.0], atol=1e-6)
+    # the same path ended on time adds nothing: a bead 48 mm long has marks to 47.5
+    short = BeadTrack(INFO, 100.0, 2.5)
+    marks = feed(short, t, pos)
+    short.end(float(t[-1]) + 0.004)
+    assert short.reckon_end() == 0.0
+    marks += short.new_marks()
+    assert [m.index for m in marks] == list(range(20)) and short.marks_total() == 20

@@ -99,3 +99,23 @@ def test_the_flow_drift_scenario_lays_beads_far_off_target_open_loop() -> None:
         calm.step_along(traj, t, dt, 0.0 if b is None else traj.beads[b].nominal_flow)
     w, _ = laid_errors(traj, calm.beads)
     assert float(np.sqrt(np.nanmean(w**2))) < drifted / 2
+
+
+def test_the_ends_are_scored_beside_the_windowed_width() -> None:
+    """width_start_error_mm / width_end_error_mm: mean |laid - target| over each bead's first
+    and last bead width, the part laid_errors' window leaves out (issue 14)."""
+    from cellctl.sim.cell import end_errors, laid_errors, scenario_trajectory
+    from cellctl.sim.process import BeadRecord
+
+    traj = scenario_trajectory("nominal")
+    beads = {}
+    for bead in traj.beads:
+        s = np.round(np.arange(0.0, 50.0 + 1e-9, 0.1), 6)
+        width = np.where(s < 6.0, 3.0, np.where(s > 44.0, 6.5, 6.0))  # narrow start, wide end
+        beads[bead.id] = BeadRecord(s=list(s), t=list(s), area=list(width), width=list(width),
+                                    height=[2.0] * len(s), setpoint=[1.0] * len(s))
+    start, end = end_errors(traj, beads)
+    # 0.5 mm samples over [0, 6] and [44, 50]: 12 of 13 off by 3.0 (start) and 0.5 (end)
+    assert start == pytest.approx(3.0 * 12 / 13) and end == pytest.approx(0.5 * 12 / 13)
+    w, _ = laid_errors(traj, beads)
+    assert np.nanmax(np.abs(w)) < 1e-9  # the window, a bead width in, sees none of it

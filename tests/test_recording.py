@@ -61,7 +61,7 @@ def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) 
     straight = [r for r in ok if r["turn_deg"] < 10.0]
     assert len(straight) >= len(ok) - 4  # the slices at the corner are flagged
     for r in straight:  # the fake camera's bead through the real profiler
-        assert abs(r["width_mm"] - 6.0) < 0.4 and abs(r["height_mm"] - 2.0) < 0.3
+        assert abs(r["width_mm"] - 6.0) < 0.4 and abs(r["height_mm"] - 2.0) < 0.3, r
         assert 8.0 <= r["behind_mm"] <= 25.0
     assert summary["recorded_frames"] == len({r["frame"] for r in slices})
     from cellctl.store import slice_rows  # the same slices, committed to the run database

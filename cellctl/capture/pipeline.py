@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.capture.bead_ends import halves, near_end, past_end, uniform_reason
 from cellctl.capture.layer_tops import LayerTops
 from cellctl.capture.mount import CameraMount
 from cellctl.capture.nearest import NearestPoints
@@ -27,7 +28,7 @@ from cellctl.link.pose_buffer import PoseBuffer
 from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, Message
 from cellctl.profiler.frame import SliceGeometry, profile_frame
 from cellctl.profiler.learner import ShapeLearner
-from cellctl.profiler.result import SliceProfile
+from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.shapes import BeadShape
 from cellctl.profiler.slice import fixed_shape
 from devices.camera import CameraFrame, CameraInfo
@@ -151,14 +152,28 @@ class CapturePipeline:
                 cap.mark.bead_id, cap.mark.layer, 0.0, 0.0)))
         hint = self._neighbour_hint(cap, state.info)
         geometry, substrate = self._on_layer_below(cap)
-        prof = profile_frame(frame.depth, self.camera.K, cap.T_world_camera,
-                             self.settings.profiler, geometry=geometry, shape=state.shape,
-                             previous=state.previous, neighbour_hint_mm=hint,
-                             substrate_z_mm=substrate, depth_scale_m=frame.depth_scale_m)
-        if state.shape is None and self.settings.profiler.method == "fit":
+        end = near_end(cap.mark.s_mm, cap.to_end_mm, state.info.target_width_mm)
+        length = None if cap.to_end_mm is None else cap.mark.s_mm + cap.to_end_mm
+        cap_reason = past_end(geometry, cap.mark.s_mm, length, end) if end else None
+
+        def measure(g: SliceGeometry, previous: SliceProfile | None) -> SliceProfile:
+            return profile_frame(frame.depth, self.camera.K, cap.T_world_camera,
+                                 self.settings.profiler, geometry=g, shape=state.shape,
+                                 previous=previous, neighbour_hint_mm=hint,
+                                 substrate_z_mm=substrate, depth_scale_m=frame.depth_scale_m)
+
+        if cap_reason is not None:  # bead_ends.py: the cap, not a section
+            prof = failed(cap_reason, method=self.settings.profiler.method)
+        else:
+            prof = measure(geometry, None if end else state.previous)
+            if end and prof.ok:  # one section along the slice, or none
+                why = uniform_reason(end, *(measure(h, None) for h in halves(geometry)))
+                if why is not None:
+                    prof = failed(why, method=prof.method, n_points=prof.n_points, y_mm=prof.y_mm)
+        if state.shape is None and self.settings.profiler.method == "fit" and not end:
             state.learner.observe(prof)
             state.shape = state.learner.shape()
-        state.previous = prof if prof.ok else None
+        state.previous = prof if prof.ok and not end else None
         self.slices += 1
         self.failed_slices += 0 if prof.ok else 1
         record = slice_record(cap, prof, state.info, now_pc_t, hint, geometry)

@@ -42,6 +42,8 @@ class GapReason(StrEnum):
     OUT_OF_VIEW = "out_of_view"  # in the window, but the slice box was not inside the image
     BEAD_END = "bead_end"  # the bead ended (or the job, or the next bead began) first
     NO_POSE = "no_pose"  # frames came, but without a pose at their exposure
+    POSE_GAP = "pose_gap"  # the pose stream stalled across the bead's end: the marks the
+    # nozzle went past unseen (track.reckon_end) have no known place
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,6 +287,8 @@ class CaptureScheduler:
     # --- gaps -----------------------------------------------------------------------------
 
     def _reason(self, bead: _Open, mark: Mark, closing: bool) -> GapReason:
+        if mark.s_mm > bead.track.length_mm + bead.track.end_tolerance_mm:
+            return GapReason.POSE_GAP
         if mark.index in bead.seen_in_window:
             return GapReason.OUT_OF_VIEW
         if closing:
@@ -304,6 +308,7 @@ class CaptureScheduler:
                                   mark.s_mm, reason))
 
     def _close(self, bead: _Open) -> None:
+        bead.track.reckon_end()
         self._collect(bead)
         for mark in bead.pending:
             self._gap(bead, mark, closing=True)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+POSE_GAP_S = 0.02  # five ticks of a 250 Hz pose stream: longer before a bead's end is a gap
+
 
 @dataclass(frozen=True, eq=False)
 class Mark:
@@ -72,6 +74,7 @@ class BeadTrack:
         self._s: list[float] = []
         self._next_index = 0  # the next mark to emit
         self._tip: tuple[float, np.ndarray] | None = None  # latest pose, maybe not a vertex
+        self._end_short_mm = 0.0  # how far the nozzle may have gone past the last pose
 
     # --- feeding --------------------------------------------------------------------------
 
@@ -107,6 +110,24 @@ class BeadTrack:
         if self._tip is not None and self._t and self._tip[0] > self._t[-1]:
             t, p = self._tip
             self._append(t, p, self._s[-1] + float(np.linalg.norm(p - self._p[-1])))
+
+    def reckon_end(self, pose_gap_s: float = POSE_GAP_S) -> float:
+        """Called once the ended bead's poses are all in (it closes): the mm the nozzle may
+        have gone past its last pose before the end (0: none missing).
+
+        A robot whose pose ticks stall across a bead's end (a busy controller or PC: 0.45 s
+        was seen under a CPU hog) sends its next pose stamped past the end, which the path
+        must not take; the path then stops short, and the marks beyond were never made,
+        neither a slice nor a gap. At its last speed for the time between its last pose and
+        the end, the nozzle went at most this far: the marks up to there are made (placed at
+        the path's end), for the scheduler to count as unplaced (a `pose_gap`)."""
+        end = self.end_robot_t
+        if end is None or len(self._t) < 2 or end - self._t[-1] <= pose_gap_s:
+            return 0.0
+        dt = self._t[-1] - self._t[-2]
+        speed = (self._s[-1] - self._s[-2]) / dt if dt > 0 else 0.0
+        self._end_short_mm = max(speed * (end - self._t[-1]), 0.0)
+        return self._end_short_mm
 
     # --- reading --------------------------------------------------------------------------
 
@@ -181,7 +202,7 @@ class BeadTrack:
         # An ended bead's last mark may lie a hair past the sampled length: samples cut the
         # corners of the path (at most 0.04 mm a corner at 250 Hz and 30 mm/s), so the bead's
         # true length can be a multiple of the spacing while the sampled one falls short.
-        final_to = (self.length_mm + self.end_tolerance_mm if self.ended
+        final_to = (self.length_mm + self.end_tolerance_mm + self._end_short_mm if self.ended
                     else self.length_mm - max(self.tangent_mm, self.corner_reach_mm))
         while True:
             s_mark = self._next_index * self.spacing_mm
@@ -198,4 +219,5 @@ class BeadTrack:
         """How many marks the bead has, once ended (0, spacing, ... up to its length)."""
         if not self._s:
             return 0
-        return int(math.floor((self.length_mm + self.end_tolerance_mm) / self.spacing_mm)) + 1
+        return int(math.floor((self.length_mm + self.end_tolerance_mm + self._end_short_mm)
+                              / self.spacing_mm)) + 1

@@ -94,6 +94,10 @@ class CellResult:
     # the width error outside the first RECOVERY_S after each step of a disturbance (a
     # clog's onset and its clearing): what the loop holds once it has recovered
     width_rms_settled_mm: float = math.nan
+    # the ends the width scores leave out (issue 14): mean |laid width - target| over each
+    # bead's first and last bead width, all beads
+    width_start_error_mm: float = math.nan
+    width_end_error_mm: float = math.nan
 
     def summary(self) -> dict[str, Any]:
         def r(v: float) -> float | None:
@@ -108,7 +112,9 @@ class CellResult:
                 "wall_s": round(self.wall_s, 1), "run_db": self.run_db, "run_id": self.run_id,
                 "report": self.report,
                 "safe_while_laying_s": round(self.safe_while_laying_s, 2),
-                "width_rms_settled_mm": r(self.width_rms_settled_mm)}
+                "width_rms_settled_mm": r(self.width_rms_settled_mm),
+                "width_start_error_mm": r(self.width_start_error_mm),
+                "width_end_error_mm": r(self.width_end_error_mm)}
 
 
 def scaled_for(settings: Settings, time_scale: float) -> Settings:
@@ -167,6 +173,25 @@ def scenario_process(settings: Settings, scenario: str, traj: Trajectory) -> Pro
                       max_area_mm2=2.0 * target_area(b0))
 
 
+def end_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[float, float]:
+    """Mean |laid width - target| over the first and over the last bead width of every bead
+    laid, every 0.5 mm: what `laid_errors`' window leaves out (NaN: nothing laid)."""
+    starts, ends = [], []
+    for bead in traj.beads:
+        rec = beads.get(bead.id)
+        if rec is None or len(rec.s) < 2:
+            continue
+        length, w = rec.s[-1], bead.width_mm
+        s = np.arange(0.0, length + 1e-9, 0.5)
+        err = np.abs(rec.width_at(s) - w)
+        starts.append(err[s <= w])
+        ends.append(err[s >= length - w])
+    def mean(parts: list[np.ndarray]) -> float:
+        return float(np.mean(np.concatenate(parts))) if parts else math.nan
+
+    return mean(starts), mean(ends)
+
+
 def laid_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[np.ndarray, np.ndarray]:
     """Laid width and height minus the job's targets, every 0.5 mm from a bead width after
     each bead's start to a bead width before its end (NaN where nothing was laid)."""
@@ -219,6 +244,7 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     result.safe_while_laying_s = outcome.safe_while_laying_s
     result.width_rms_settled_mm = _settled_rms(traj, outcome.beads,
                                                disturbances_for(scenario, traj)[1])
+    result.width_start_error_mm, result.width_end_error_mm = end_errors(traj, outcome.beads)
     return result
 
 
