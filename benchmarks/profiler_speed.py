@@ -21,6 +21,7 @@ from _common import check, machine, numpy_op_us, pin_one_core, summary, timings_
 
 from cellctl.profiler import PARABOLIC, ProfilerParams, ShapeLearner, profile_slice  # noqa: E402
 from cellctl.profiler.frame import profile_frame  # noqa: E402
+from cellctl.profiler.sensor import SensorParams, SensorTerms  # noqa: E402
 from cellctl.sim.beads import Bead, Sampling, Surface, sample  # noqa: E402
 from cellctl.sim.depth_render import (  # noqa: E402
     camera_looking_down,
@@ -105,6 +106,16 @@ def main(calls: int = 1500) -> int:
         check(f"{name} frame <= 2 ms median", med <= 2000.0,
               f"{med / 1000:.2f} ms median, {p99 / 1000:.2f} ms p99; "
               f"{THESIS_MS * 1000 / med:.0f}x faster than the thesis's {THESIS_MS} ms")
+        if w == 848:  # with a calibrated sensor correction (profiler.sensor, issue 13)
+            cal = params.model_copy(update={"sensor": SensorParams(
+                width=SensorTerms(offset_mm=1.5, gain=0.8, across_mm=-0.2, distance_mm=0.1),
+                height=SensorTerms(offset_mm=0.4, gain=0.9))})
+            tc = timings_us(_stream(imgs, lambda d, prev, K=K, T=T, cal=cal: profile_frame(
+                d, K, T, cal, shape=PARABOLIC, previous=prev)), calls // 2)
+            medc, p99c = _report(f"{name}: same, profiler.sensor correcting", tc)
+            check(f"{name} frame with the sensor correction <= 2 ms median", medc <= 2000.0,
+                  f"{medc / 1000:.2f} ms median, {p99c / 1000:.2f} ms p99; the correction "
+                  f"{medc - med:+.0f} us against the frame above")
     unpin()
     return summary()
 

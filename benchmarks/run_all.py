@@ -22,6 +22,7 @@ import profiler_speed  # noqa: E402
 import robot_link  # noqa: E402
 import rounded_beads  # noqa: E402
 import simulated_cell  # noqa: E402
+import stereo_calibration  # noqa: E402
 import stereo_camera  # noqa: E402
 import thesis_tables  # noqa: E402
 
@@ -30,8 +31,8 @@ def main() -> int:
     status = 0
     for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
                    robot_link, capture_positions, fake_camera_render, stereo_camera,
-                   actuator_write, flow_control, layer_height, fill_control, daemon_latency,
-                   simulated_cell):
+                   stereo_calibration, actuator_write, flow_control, layer_height, fill_control,
+                   daemon_latency, simulated_cell):
         start = time.perf_counter()
         status |= module.main([]) if module is daemon_latency else module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")

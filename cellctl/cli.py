@@ -34,8 +34,10 @@ COMMANDS = (run, simulate, record, replay, runs, report, faults, status, profile
 def common_options() -> argparse.ArgumentParser:
     """Options every subcommand takes (a parent parser)."""
     parent = argparse.ArgumentParser(add_help=False)
-    parent.add_argument("--config", metavar="FILE", default=None,
-                        help="cell configuration (YAML); default: the embedded simulated cell")
+    parent.add_argument("--config", metavar="FILE", default=None, action="append",
+                        help="cell configuration (YAML); default: the embedded simulated cell. "
+                        "Repeatable: later files apply over earlier ones (e.g. --config "
+                        "cell.yaml --config CAL.yaml)")
     parent.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                         dest="overrides", help="override one setting, e.g. profiler.method=gradient "
                         "(repeatable)")

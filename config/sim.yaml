@@ -21,6 +21,17 @@ profiler:
   gradient:
     kernel: sobel     # sobel | prewitt
     gaussian: true
+  sensor:             # the depth camera's correction of a frame slice (docs/profiler.md); fit it
+    width:            # with `cellctl calibrate beads`; these defaults change nothing
+      offset_mm: 0.0  # q = offset + gain q_measured + across sin^2(baseline, bead) + distance (d/100 mm - 1)
+      gain: 1.0
+      across_mm: 0.0
+      distance_mm: 0.0
+    height:
+      offset_mm: 0.0
+      gain: 1.0
+      across_mm: 0.0
+      distance_mm: 0.0
 
 camera:
   driver: fake          # fake (the simulated camera) | realsense (needs pip install 'cellctl[realsense]')

@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 
+from cellctl.bead_calibration import CANDIDATE_SHAPES, DEFAULT_TERMS
 from cellctl.config import Settings
 from cellctl.inputs import InputError, load_frame
 from cellctl.profiler.frame import deproject
@@ -30,6 +31,25 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
     plane.add_argument("--threshold-mm", type=_positive_float, default=0.5, metavar="MM",
                        help="largest distance of a substrate point from the plane (default 0.5)")
     plane.set_defaults(handler=run)
+    beads = kinds.add_parser(
+        "beads", parents=[parent], help="fit profiler.sensor from hand-measured reference beads",
+        description="Measure reference beads (width and height measured by hand, e.g. with "
+        "calipers) as `cellctl profile` reads their frames, fit the sensor correction "
+        "(profiler.sensor) by least squares, print each bead's residual before and after, and "
+        "write the fit as a configuration fragment for --config. Exit 2, writing nothing, if "
+        "the reference file or a frame is wrong.")
+    beads.add_argument("reference", metavar="REFERENCE.yaml",
+                       help="beads: a list of {frame: PATH, width_mm: MM, height_mm: MM}; "
+                       "paths relative to the file's folder")
+    beads.add_argument("--out", required=True, metavar="CAL.yaml",
+                       help="the configuration fragment to write (profiler.sensor)")
+    beads.add_argument("--terms", default=",".join(DEFAULT_TERMS), metavar="T,...",
+                       help="terms fitted besides the offset, from gain, across, distance "
+                       f"(default {','.join(DEFAULT_TERMS)}; '' for the offset alone)")
+    beads.add_argument("--shapes", default=",".join(CANDIDATE_SHAPES), metavar="S,...",
+                       help="cross-section families tried besides profiler.shape; the best "
+                       f"fit is kept (default {','.join(CANDIDATE_SHAPES)}; '' for none)")
+    beads.set_defaults(handler=run_beads)
 
 
 def _positive_float(text: str) -> float:
@@ -84,3 +104,15 @@ def _yaml_float(value: float) -> str:
     if "e" in text and "." not in text:
         text = text.replace("e", ".0e", 1)
     return text
+
+
+def run_beads(args: argparse.Namespace, settings: Settings) -> int:
+    """`cellctl calibrate beads`: exit 0 and CAL.yaml written, or 2 and nothing written."""
+    from cellctl.commands.calibrate_beads import calibrate_beads
+
+    return calibrate_beads(args.reference, args.out, settings, _listed(args.terms),
+                           _listed(args.shapes))
+
+
+def _listed(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())

@@ -97,10 +97,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 def _profile_frames(paths: list[Path], params: ProfilerParams, correction: np.ndarray,
                     args: argparse.Namespace) -> int:
-    """One PATH's frames in order, as one bead: a first pass learns the shape, a second
-    measures (each frame warm-started from the one before)."""
-    from cellctl.profiler.frame import profile_frame
-
+    """One PATH's frames in order, as one bead (`measure_bead`)."""
     loaded, failures = [], 0
     for path in paths:
         try:
@@ -108,25 +105,38 @@ def _profile_frames(paths: list[Path], params: ProfilerParams, correction: np.nd
         except InputError as exc:
             _report_error(str(exc))
             failures += 1
+    for frame, prof in zip(loaded, measure_bead(loaded, params, correction,
+                                                args.neighbour_mm), strict=True):
+        _emit(frame.source, [prof], args.json)
+    return failures
+
+
+def measure_bead(frames: list, params: ProfilerParams, correction: np.ndarray,
+                 neighbour_mm: float | None = None) -> list[SliceProfile]:
+    """One bead's frames (cellctl.inputs.DepthFrame) in order, as `cellctl profile` measures
+    them: a first pass learns the shape, a second measures (each frame warm-started from the
+    one before). Shared with `cellctl calibrate beads`, so it calibrates what profile reads."""
+    from cellctl.profiler.frame import profile_frame
+
     shape = fixed_shape(params)
 
     def measure(frame, shape_, previous):
         return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
                              travel_dir=frame.travel_dir, roi=frame.roi,
                              plane_correction=correction, shape=shape_, previous=previous,
-                             neighbour_hint_mm=args.neighbour_mm)
+                             neighbour_hint_mm=neighbour_mm)
 
     if shape is None and params.method == "fit":
-        learner = ShapeLearner(window=max(len(loaded), 1))
-        for frame in loaded:
+        learner = ShapeLearner(window=max(len(frames), 1))
+        for frame in frames:
             learner.observe(measure(frame, None, None))
         shape = learner.shape()
-    previous = None
-    for frame in loaded:
+    previous, out = None, []
+    for frame in frames:
         prof = measure(frame, shape, previous)
         previous = prof if prof.ok else None
-        _emit(frame.source, [prof], args.json)
-    return failures
+        out.append(prof)
+    return out
 
 
 def _emit(source: str, profiles: list[SliceProfile], as_json: bool) -> None:

@@ -45,31 +45,51 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def load_settings(
-    path: str | Path | None = None, overrides: Sequence[str] = (), *, use_default: bool = True
+    path: str | Path | Sequence[str | Path] | None = None, overrides: Sequence[str] = (), *,
+    use_default: bool = True
 ) -> Settings:
     """Load a configuration file (or the embedded default), apply overrides, validate.
 
-    Raises ConfigError naming the file and line, the dotted key, the value and what is allowed.
+    Several files (`--config cell.yaml --config CAL.yaml`) are merged in order, key by key:
+    a later file's keys replace the earlier's, so a fragment such as the `profiler.*` of
+    `cellctl calibrate beads` applies over the cell's configuration. Raises ConfigError naming
+    the file and line, the dotted key, the value and what is allowed.
     """
-    if path is None and use_default:
-        path = default_config_path()
+    paths = [path] if isinstance(path, str | Path) else list(path or [])
+    if not paths and use_default:
+        paths = [default_config_path()]
     data: dict[str, Any] = {}
     lines: dict[str, int] = {}
+    origin: dict[str, str] = {}
     source = "(defaults)"
-    if path is not None:
-        path = Path(path)
-        source = str(path)
-        data, lines = read_yaml(path)
-    return settings_from_data(data, overrides, source, lines)
+    for i, one in enumerate(paths):
+        one = Path(one)
+        more, more_lines = read_yaml(one)
+        if i == 0:
+            source, data, lines = str(one), more, more_lines
+            continue
+        _merge(data, more)
+        origin.update({k: f"{one}:{n}" for k, n in more_lines.items()})
+    return settings_from_data(data, overrides, source, lines, origin)
+
+
+def _merge(into: dict[str, Any], more: dict[str, Any]) -> None:
+    """`more` over `into`, section by section (a value, or a list, replaces wholesale)."""
+    for key, value in more.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = copy.deepcopy(value)
 
 
 def settings_from_data(data: dict[str, Any], overrides: Sequence[str] = (),
-                       source: str = "(settings)", lines: dict[str, int] | None = None
-                       ) -> Settings:
-    """Validate settings given as data (a recording's session.json), with overrides."""
+                       source: str = "(settings)", lines: dict[str, int] | None = None,
+                       origin: dict[str, str] | None = None) -> Settings:
+    """Validate settings given as data (a recording's session.json), with overrides.
+    `origin` names where a key came from when not `source` (a later file, a --set)."""
     data = copy.deepcopy(data)
     lines = lines or {}
-    origin: dict[str, str] = {}
+    origin = dict(origin or {})
     for text in overrides:
         key, value = parse_override(text)
         _set_dotted(data, key, value, f"--set {text}")

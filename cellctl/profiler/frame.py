@@ -17,6 +17,7 @@ import numpy as np
 
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile, failed
+from cellctl.profiler.sensor import correct, raw_previous, view_of
 from cellctl.profiler.shapes import BeadShape
 from cellctl.profiler.slice import profile_slice
 
@@ -296,8 +297,21 @@ def profile_frame(
 ) -> SliceProfile:
     """Profile the slice one depth frame sees. Never raises on data: a frame without a
     measurable bead (invalid depth, camera not looking at the substrate, slice outside the
-    image) comes back with ok=False and the reason."""
-    got = frame_slice_points(depth_m, K, T_world_camera, params, travel_dir=travel_dir,
+    image) comes back with ok=False and the reason. A non-default `params.sensor` corrects the
+    width and height for how the camera sees this slice (cellctl.profiler.sensor)."""
+    sensor = params.sensor
+    T = T_world_camera
+    if not sensor.identity:  # the correction needs the slice's geometry: derive it once here
+        if plane_correction is not None:
+            T = np.asarray(plane_correction, dtype=np.float64) @ np.asarray(T, np.float64)
+            plane_correction = None
+        if geometry is None:
+            geometry = slice_geometry(T, travel_dir=travel_dir, roi=roi,
+                                      span_mm=params.span_mm, slice_mm=params.slice_mm)
+            if isinstance(geometry, str):
+                return failed(geometry, method=params.method)
+        previous = raw_previous(previous)
+    got = frame_slice_points(depth_m, K, T, params, travel_dir=travel_dir,
                              roi=roi, plane_correction=plane_correction, geometry=geometry,
                              depth_scale_m=depth_scale_m)
     if isinstance(got, str):
@@ -305,5 +319,8 @@ def profile_frame(
     points, y_mm = got
     # profile_slice pivots its de-yaw on y_mm, so the points' y must share its origin.
     points[:, 1] += y_mm
-    return profile_slice(points, params, shape=shape, previous=previous, y_mm=y_mm,
+    prof = profile_slice(points, params, shape=shape, previous=previous, y_mm=y_mm,
                          neighbour_hint_mm=neighbour_hint_mm, substrate_z_mm=substrate_z_mm)
+    if sensor.identity or not prof.ok:
+        return prof
+    return correct(prof, sensor, view_of(T, geometry.along, geometry.origin))

@@ -10,6 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from cellctl.profiler.sensor import SensorParams
+
 Method = Literal["fit", "gradient"]
 ShapeName = Literal["auto", "parabolic", "cosine", "elliptical", "box"]
 
@@ -62,3 +64,4 @@ class ProfilerParams(_Strict):
     )
     fill: FillParams = FillParams()
     gradient: GradientParams = GradientParams()
+    sensor: SensorParams = SensorParams()

@@ -1,0 +1,216 @@
+"""Calibration of the sensor correction (`profiler.sensor`) against reference beads whose
+width and height were measured by hand (issue 13, item 3): read the reference file, measure
+each bead as `cellctl profile` does with no correction, fit the correction's terms by least
+squares, and give the residuals before and after. Pure numpy; every refusal is a
+CalibrationError whose message names what is wrong and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import ValidationError
+
+from cellctl.config.errors import ConfigError
+from cellctl.config.explain import read_yaml
+from cellctl.inputs import InputError, expand_paths, load_frame
+from cellctl.profiler.frame import slice_geometry
+from cellctl.profiler.params import ProfilerParams
+from cellctl.profiler.sensor import SensorParams, SensorTerms, SensorView, view_of
+
+WIDTH_RANGE_MM = (1.0, 30.0)
+HEIGHT_RANGE_MM = (0.2, 20.0)
+MIN_BEADS = 3
+TERMS = ("gain", "across", "distance")  # the offset is always fitted
+DEFAULT_TERMS = ("gain",)  # what 12 stereo beads support (docs/profiler.md)
+CANDIDATE_SHAPES = ("parabolic", "cosine", "elliptical")  # tried besides the configured one
+_ENTRY_KEYS = {"frame", "width_mm", "height_mm"}
+
+
+class CalibrationError(Exception):
+    """A reason to refuse the calibration (and write nothing)."""
+
+
+@dataclass(frozen=True)
+class ReferenceBead:
+    frame: Path
+    width_mm: float
+    height_mm: float
+    where: str  # file:line of the entry
+
+
+@dataclass(frozen=True)
+class MeasuredBead:
+    ref: ReferenceBead
+    width_mm: float  # as measured, uncorrected (mean over a directory's frames)
+    height_mm: float
+    view: SensorView
+
+
+def read_reference(path: str | Path) -> list[ReferenceBead]:
+    """The beads of a reference file, each checked: a frame path (relative to the file's
+    folder) and hand-measured width_mm and height_mm within the allowed ranges."""
+    path = Path(path)
+    try:
+        data, lines = read_yaml(path, what="reference beads")
+    except ConfigError as exc:
+        raise CalibrationError(str(exc)) from None
+    beads = data.get("beads")
+    if not isinstance(beads, list) or set(data) != {"beads"}:
+        raise CalibrationError(f"{path}: expected one key, 'beads': a list of entries "
+                               "{frame: PATH, width_mm: MM, height_mm: MM}")
+    out = []
+    for i, entry in enumerate(beads):
+        where = f"{path}:{lines.get(f'beads.{i}', '?')}"
+        if not isinstance(entry, dict) or set(entry) != _ENTRY_KEYS:
+            got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
+            raise CalibrationError(f"{where}: beads[{i}] must have exactly the keys frame, "
+                                   f"width_mm, height_mm; got {got}")
+        frame = entry["frame"]
+        if not isinstance(frame, str) or not frame:
+            raise CalibrationError(f"{where}: beads[{i}].frame must be a path (a .npz depth "
+                                   f"frame or a directory of one bead's frames); got {frame!r}")
+        sizes = []
+        for key, (lo, hi) in (("width_mm", WIDTH_RANGE_MM), ("height_mm", HEIGHT_RANGE_MM)):
+            value = entry[key]
+            if (isinstance(value, bool) or not isinstance(value, int | float)
+                    or not math.isfinite(value) or not lo <= value <= hi):
+                raise CalibrationError(f"{where}: beads[{i}].{key} = {value!r}: must be a "
+                                       f"number of mm from {lo:g} to {hi:g}")
+            sizes.append(float(value))
+        frame_path = Path(frame) if Path(frame).is_absolute() else path.parent / frame
+        out.append(ReferenceBead(frame_path, sizes[0], sizes[1], where))
+    if len(out) < MIN_BEADS:
+        raise CalibrationError(f"{path}: {len(out)} reference bead(s); a calibration needs "
+                               f"at least {MIN_BEADS}")
+    return out
+
+
+def measure_reference(bead: ReferenceBead, params: ProfilerParams,
+                      plane_correction: np.ndarray) -> MeasuredBead:
+    """The bead measured as `cellctl profile` reads its frame(s), with no sensor correction
+    (the fit replaces any correction, it does not compose with it)."""
+    from cellctl.commands.profile import measure_bead
+
+    raw = params.model_copy(update={"sensor": SensorParams()})
+    frames = []
+    for path, kind in expand_paths([str(bead.frame)]):
+        if kind != "frame":
+            reason = kind.removeprefix("error:") if kind.startswith("error:") else \
+                f"{path}: a {kind}, not a depth frame (.npz)"
+            raise CalibrationError(f"{bead.where}: {reason}")
+        try:
+            frames.append(load_frame(path))
+        except InputError as exc:
+            raise CalibrationError(f"{bead.where}: {exc}") from None
+    profiles = measure_bead(frames, raw, plane_correction)
+    bad = [(f.source, p.reason) for f, p in zip(frames, profiles, strict=True) if not p.ok]
+    if bad:
+        source, reason = bad[0]
+        raise CalibrationError(f"{bead.where}: frame {source} measures nothing ({reason}); "
+                               "every reference frame must show its bead")
+    views = [_view(f, raw, plane_correction) for f in frames]
+    return MeasuredBead(bead, float(np.mean([p.width_mm for p in profiles])),
+                        float(np.mean([p.height_mm for p in profiles])),
+                        SensorView(float(np.mean([v.across for v in views])),
+                                   float(np.mean([v.distance_mm for v in views]))))
+
+
+def _view(frame, params: ProfilerParams, plane_correction: np.ndarray) -> SensorView:
+    T = np.asarray(plane_correction, dtype=np.float64) @ frame.T_world_camera
+    geom = slice_geometry(T, travel_dir=frame.travel_dir, roi=frame.roi,
+                          span_mm=params.span_mm, slice_mm=params.slice_mm)
+    return view_of(T, geom.along, geom.origin)  # a frame that measured has a geometry
+
+
+def fit(beads: list[MeasuredBead], terms: tuple[str, ...] = DEFAULT_TERMS) -> SensorParams:
+    """Least squares, per quantity, of the hand-measured value on the measured one and the
+    view: q_ref = offset + gain q + across sin^2(theta) + distance (d/100 - 1)."""
+    unknown = set(terms) - set(TERMS)
+    if unknown:
+        raise CalibrationError(f"unknown term(s) {sorted(unknown)}; allowed: {', '.join(TERMS)}")
+    if len(beads) < max(MIN_BEADS, len(terms) + 2):
+        raise CalibrationError(f"{len(beads)} usable beads cannot fit offset + "
+                               f"{' + '.join(terms) or 'nothing'}: need at least "
+                               f"{max(MIN_BEADS, len(terms) + 2)}")
+    fitted = {}
+    for name in ("width", "height"):
+        q = np.array([getattr(b, f"{name}_mm") for b in beads])
+        ref = np.array([getattr(b.ref, f"{name}_mm") for b in beads])
+        cols = {"offset_mm": np.ones_like(q)}
+        if "gain" in terms:
+            cols["gain"] = q
+        if "across" in terms:
+            cols["across_mm"] = np.array([b.view.across for b in beads])
+        if "distance" in terms:
+            cols["distance_mm"] = np.array([b.view.distance_term for b in beads])
+        A = np.column_stack(list(cols.values()))
+        if np.linalg.matrix_rank(A) < A.shape[1]:
+            raise CalibrationError(
+                f"the reference beads cannot separate the terms {list(cols)}: they need "
+                "different sizes, and for 'across' both baseline orientations, for "
+                "'distance' different distances")
+        target = ref if "gain" in terms else ref - q
+        coef = np.linalg.lstsq(A, target, rcond=None)[0]
+        values = {k: round(float(v), 5) for k, v in zip(cols, coef, strict=True)}
+        try:
+            fitted[name] = SensorTerms(**values)
+        except ValidationError as exc:
+            raise CalibrationError(f"the {name} fit {values} is outside what the correction "
+                                   f"allows ({exc.errors()[0]['msg']}): check the reference "
+                                   "values and frames") from None
+    return SensorParams(**fitted)
+
+
+def residuals(beads: list[MeasuredBead], sensor: SensorParams) -> np.ndarray:
+    """(n, 2) corrected minus hand-measured width and height, mm."""
+    return np.array([(sensor.width.apply(b.width_mm, b.view) - b.ref.width_mm,
+                      sensor.height.apply(b.height_mm, b.view) - b.ref.height_mm)
+                     for b in beads])
+
+
+@dataclass(frozen=True)
+class Fit:
+    shape: str  # the profiler.shape the beads were measured with
+    beads: list[MeasuredBead]
+    sensor: SensorParams
+
+    @property
+    def score(self) -> float:
+        """Mean squared residual after the fit, width and height together (mm^2)."""
+        return float(np.mean(residuals(self.beads, self.sensor) ** 2))
+
+
+def calibrate(refs: list[ReferenceBead], params: ProfilerParams, plane_correction: np.ndarray,
+              terms: tuple[str, ...] = DEFAULT_TERMS,
+              shapes: tuple[str, ...] = CANDIDATE_SHAPES) -> tuple[Fit, list[Fit | str]]:
+    """The best fit over the cross-section families tried (the configured profiler.shape
+    first, then `shapes`): a stereo camera's bead reads more repeatably through a pinned
+    family than through one learnt per frame (docs/profiler.md). The configured shape must
+    measure every bead (else CalibrationError naming the frame); another family that cannot
+    is skipped, its reason in the list of every attempt."""
+    tried: list[Fit | str] = []
+    order = [params.shape] + [s for s in shapes if s != params.shape]
+    for shape in order:
+        p = params.model_copy(update={"shape": shape})
+        try:
+            beads = [measure_reference(r, p, plane_correction) for r in refs]
+            tried.append(Fit(shape, beads, fit(beads, terms)))
+        except CalibrationError as exc:
+            if shape == params.shape:
+                raise
+            tried.append(f"shape {shape}: {exc}")
+    best = min((t for t in tried if isinstance(t, Fit)), key=lambda t: t.score)
+    return best, tried
+
+
+def calibration_yaml(sensor: SensorParams, shape: str, header: list[str]) -> str:
+    """The configuration fragment: `profiler.shape` and `profiler.sensor`, every term
+    written out."""
+    body = {"profiler": {"shape": shape, "sensor": sensor.model_dump()}}
+    comments = "".join(f"# {line}\n" for line in header)
+    return comments + yaml.safe_dump(body, sort_keys=False, default_flow_style=False)

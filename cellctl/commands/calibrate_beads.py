@@ -1,0 +1,90 @@
+"""`cellctl calibrate beads REFERENCE.yaml --out CAL.yaml`: the sensor correction fitted on
+hand-measured beads, the fit printed bead by bead, the fragment written only if all is well."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from cellctl.bead_calibration import (
+    CANDIDATE_SHAPES,
+    CalibrationError,
+    Fit,
+    calibrate,
+    calibration_yaml,
+    read_reference,
+    residuals,
+)
+from cellctl.config import ConfigError, Settings
+from cellctl.config.loader import settings_from_data
+from cellctl.profiler.sensor import SensorParams
+
+
+def calibrate_beads(reference: str | Path, out: str | Path, settings: Settings,
+                    terms: tuple[str, ...],
+                    shapes: tuple[str, ...] = CANDIDATE_SHAPES) -> int:
+    """Exit 0 with `out` written, or 2 with the reason on stderr and nothing written."""
+    try:
+        refs = read_reference(reference)
+        correction = np.asarray(settings.camera.plane_correction, dtype=float)
+        best, tried = calibrate(refs, settings.profiler, correction, terms, shapes)
+    except CalibrationError as exc:
+        print(f"cellctl: calibrate beads: {exc}; nothing written", file=sys.stderr)
+        return 2
+    rms = _report(reference, best, tried, terms)
+    text = calibration_yaml(best.sensor, best.shape, [
+        f"cellctl calibrate beads {reference}: fitted on {len(best.beads)} beads",
+        f"width residual RMS {rms[0]:.3f} -> {rms[2]:.3f} mm, height {rms[1]:.3f} -> "
+        f"{rms[3]:.3f} mm; apply with --config (after the cell's configuration)"])
+    try:  # the fragment must load as the configuration it is meant to be
+        settings_from_data(yaml.safe_load(text), source=str(out))
+    except ConfigError as exc:  # pragma: no cover - SensorTerms already validated the fit
+        print(f"cellctl: calibrate beads: {exc}; nothing written", file=sys.stderr)
+        return 2
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, out)
+    except OSError as exc:
+        print(f"cellctl: calibrate beads: cannot write {out}: {exc.strerror}", file=sys.stderr)
+        return 2
+    print(f"# wrote {out}")
+    return 0
+
+
+def _report(reference: str | Path, best: Fit, tried: list, terms: tuple[str, ...]
+            ) -> list[float]:
+    """Print the fit; return the width and height RMS before and after."""
+    print(f"# {reference}: {len(best.beads)} reference beads, offset + "
+          f"{' + '.join(terms) or 'nothing'} fitted by least squares for each shape tried")
+    for t in tried:
+        if isinstance(t, Fit):
+            print(f"  shape {t.shape:10} RMS after the fit: width "
+                  f"{np.sqrt(np.mean(residuals(t.beads, t.sensor)[:, 0] ** 2)):.3f} mm, height "
+                  f"{np.sqrt(np.mean(residuals(t.beads, t.sensor)[:, 1] ** 2)):.3f} mm"
+                  f"{'   <- kept' if t is best else ''}")
+        else:
+            print(f"  {t} (skipped)")
+    before, after = residuals(best.beads, SensorParams()), residuals(best.beads, best.sensor)
+    print(f"  residuals (measured minus reference, mm), profiler.shape {best.shape}:")
+    print(f"  {'frame':40} {'width':>7} {'height':>7}  {'width before':>12} {'after':>7}  "
+          f"{'height before':>13} {'after':>7}")
+    for b, r0, r1 in zip(best.beads, before, after, strict=True):
+        name = str(b.ref.frame)
+        name = name if len(name) <= 40 else "..." + name[-37:]
+        print(f"  {name:40} {b.ref.width_mm:7.2f} {b.ref.height_mm:7.2f}  {r0[0]:+12.3f} "
+              f"{r1[0]:+7.3f}  {r0[1]:+13.3f} {r1[1]:+7.3f}")
+    rms = [float(np.sqrt(np.mean(r[:, i] ** 2))) for r in (before, after) for i in (0, 1)]
+    print(f"  {'RMS':40} {'':7} {'':7}  {rms[0]:12.3f} {rms[2]:7.3f}  {rms[1]:13.3f} "
+          f"{rms[3]:7.3f}")
+    for name in ("width", "height"):
+        t = getattr(best.sensor, name)
+        print(f"  {name} = {t.offset_mm:+.4f} mm + {t.gain:.4f} x measured "
+              f"{t.across_mm:+.4f} mm x sin^2(baseline, bead) "
+              f"{t.distance_mm:+.4f} mm x (distance / 100 mm - 1)")
+    return rms
