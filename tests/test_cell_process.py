@@ -98,3 +98,16 @@ async def test_a_cell_that_hangs_says_what_it_was_doing(monkeypatch, capfd) -> N
     finally:
         peers.close()
     assert "most recent call first" in capfd.readouterr().err  # its stacks, on its stderr
+
+
+@pytest.mark.timeout(120)
+async def test_a_cell_that_dies_says_what_it_was_doing() -> None:
+    peers = CellPeers(_settings(), "nominal")
+    try:
+        await peers.start()
+        peers._proc.kill()
+        with pytest.raises(CellProcessError, match=r"died before it could finish, while waiting "
+                           r"for the daemon to start \(idle\) \(exit code -9"):
+            await peers.finish()
+    finally:
+        peers.close()

@@ -133,7 +133,8 @@ class CellPeers:
     async def finish(self) -> CellOutcome:
         """Stop the peers (the valve last: the daemon has written its safe value by now) and
         return what was laid."""
-        self._ctl.send(("stop",))
+        with contextlib.suppress(OSError):  # a dead process: said by _receive, with its phase
+            self._ctl.send(("stop",))
         while True:
             reply = await self._receive("finish")
             if reply[0] == "result":
@@ -181,11 +182,12 @@ class CellPeers:
                 if message[0] != "robot_done":
                     return message
                 self._robot_done = True
-        except EOFError:
-            pass  # it closed its end: gone, said below
+        except (EOFError, OSError):
+            pass  # it closed its end, or died (a reset pipe): gone, said below
         if not self._proc.is_alive():
-            raise CellProcessError(f"the simulated cell's process died before it could {what} "
-                                   f"(exit code {self._proc.exitcode}; its error is on stderr)")
+            raise CellProcessError(f"the simulated cell's process died before it could {what}, "
+                                   f"while {self.status.phase} (exit code {self._proc.exitcode}; "
+                                   f"its error is on stderr)")
         return None
 
     def close(self) -> None:
