@@ -351,7 +351,11 @@ class UltimusLink:
                 self._ser = serial.Serial(
                     port=self.device, baudrate=self.baudrate, bytesize=serial.EIGHTBITS,
                     parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
-                    timeout=self.answer_timeout_s, write_timeout=self.answer_timeout_s,
+                    # a write of a few bytes is done at once; the timeout is for a port
+                    # that takes none. pyserial checks it after a write that completed too,
+                    # so a thread descheduled for longer (a busy machine) got "Write timeout"
+                    # for bytes it had sent: the protocol's 2 s, not the answer's timeout
+                    timeout=self.answer_timeout_s, write_timeout=PROTOCOL_TIMEOUT_S,
                     exclusive=True)
             except (*_IO_ERRORS, ValueError) as exc:
                 raise _Failure(f"cannot open the port ({exc})",
