@@ -151,46 +151,6 @@ def test_a_pose_stall_across_the_end_still_counts_the_last_marks() -> None:
     short = BeadTrack(INFO, 100.0, 2.5)
     marks = feed(short, t, pos)
     short.end(float(t[-1]) + 0.004)
-    assert short.reckon_end() == 0.0  # one tick late is no stall
+    assert short.reckon_end() == 0.0
     marks += short.new_marks()
     assert [m.index for m in marks] == list(range(20)) and short.marks_total() == 20
-
-
-def test_the_first_pose_after_the_end_bounds_a_stall_s_reckoning() -> None:
-    """A 0.2 s stall would allow 5 mm at the last speed, but the first pose after the end has
-    the nozzle lifted and moved across at 50 mm along: the bead ended there, so its marks go
-    to 50 mm, not 52.5 (a mark nobody laid). It also decides where the last speed falls
-    short (a decelerating stop)."""
-    track = BeadTrack(INFO, 100.0, 2.5)
-    t, pos = line(speed=25.0, seconds=1.92)  # to 48 mm
-    marks = feed(track, t, pos)
-    track.end(102.12)  # the last 0.2 s unseen
-    marks += feed(track, np.array([102.2]), np.array([[5.0, 50.0, 10.0]]))
-    assert track.reckon_end() == pytest.approx(2.0)
-    marks += track.new_marks()
-    assert [m.index for m in marks] == list(range(21)) and track.marks_total() == 21
-    slow = BeadTrack(INFO, 100.0, 2.5)
-    marks = feed(slow, t, pos)
-    slow.end(102.0)  # 80 ms unseen: 2 mm at 25 mm/s, but it got to 51 mm (say)
-    marks += feed(slow, np.array([102.1]), np.array([[4.0, 51.0, 9.0]]))
-    assert slow.reckon_end() == pytest.approx(3.0)
-
-
-def test_a_late_first_pose_keeps_s_zero_at_the_start() -> None:
-    """The robot's ticks stalled as the bead began: its first pose after BEAD_START comes
-    80 ms late, 2 mm along. The nozzle stood at the start when the bead began (the last pose
-    before it), so s = 0 is there: mark 0 at y = 0, not at 2 mm (every mark shifted, and the
-    bead's end short by as much)."""
-    track = BeadTrack(INFO, 100.0, 2.5)
-    track.add_pose(99.996, np.array([0.0, 0.0, 2.0]))  # at rest at the start
-    t, pos = line(speed=25.0, seconds=1.0, t0=100.0)
-    late = t >= 100.08
-    marks = feed(track, t[late], pos[late])
-    assert marks[0].index == 0
-    np.testing.assert_allclose(marks[0].position_mm, [0.0, 0.0, 2.0], atol=1e-9)
-    np.testing.assert_allclose(marks[1].position_mm, [0.0, 2.5, 2.0], atol=1e-9)
-    # on time, the first pose is the origin as before
-    prompt = BeadTrack(INFO, 100.0, 2.5)
-    prompt.add_pose(99.996, np.array([0.0, -0.5, 2.0]))
-    marks = feed(prompt, t, pos)
-    np.testing.assert_allclose(marks[0].position_mm, [0.0, 0.0, 2.0], atol=1e-9)

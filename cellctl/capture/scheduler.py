@@ -27,7 +27,7 @@ from enum import Enum, StrEnum
 import numpy as np
 
 from cellctl.capture.mount import CameraMount
-from cellctl.capture.track import START_LOOKBACK_S, BeadInfo, BeadTrack, Mark
+from cellctl.capture.track import BeadInfo, BeadTrack, Mark
 from cellctl.config.schema import CaptureSection
 from cellctl.link.pose_buffer import PoseBuffer, PoseMiss
 from cellctl.profiler.frame import SliceGeometry, slice_in_view
@@ -176,19 +176,16 @@ class CaptureScheduler:
             track = bead.track
             # an ended bead still takes the poses stamped up to its end that arrive after
             # BEAD_END (the robot sends the event before that tick's pose; a real controller's
-            # tasks race too): without them its last 0.1-0.3 mm, and so its last mark, go;
-            # and sees the first one after its end, which bounds a stall's reckoning
-            n = len(t)
-            if track.ended:
-                n = min(int(np.searchsorted(t, track.end_robot_t, side="right")) + 1, n)
-            for ti, pi in zip(t[:n], pos[:n], strict=True):
+            # tasks race too): without them its last 0.1-0.3 mm, and so its last mark, go
+            if track.ended and float(t[0]) > track.end_robot_t:  # type: ignore[operator]
+                continue
+            for ti, pi in zip(t, pos, strict=True):
                 track.add_pose(float(ti), pi)  # takes none stamped after the end
             self._collect(bead)
         self._synced_t = float(t[-1])
 
     def _feed(self, bead: _Open) -> None:
-        # from a little before the start: the track keeps the last pose before it (track.py)
-        t, pos = self.buffer.samples_after_robot(bead.track.start_robot_t - START_LOOKBACK_S)
+        t, pos = self.buffer.samples_after_robot(bead.track.start_robot_t - 1e-9)
         for ti, pi in zip(t, pos, strict=True):
             bead.track.add_pose(float(ti), pi)
         self._collect(bead)

@@ -21,8 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-START_LOOKBACK_S = 0.1  # a pose this long before BEAD_START is where the nozzle stood
-STALL_S = 0.01  # poses this far from a bead's start or end (2.5 ticks at 250 Hz): a stall
+POSE_GAP_S = 0.02  # five ticks of a 250 Hz pose stream: longer before a bead's end is a gap
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,34 +75,19 @@ class BeadTrack:
         self._next_index = 0  # the next mark to emit
         self._tip: tuple[float, np.ndarray] | None = None  # latest pose, maybe not a vertex
         self._end_short_mm = 0.0  # how far the nozzle may have gone past the last pose
-        self._after_end: np.ndarray | None = None  # the first pose stamped past the end
-        self._before_start: np.ndarray | None = None  # the last pose stamped before the start
 
     # --- feeding --------------------------------------------------------------------------
 
     def add_pose(self, robot_t: float, position_mm: np.ndarray) -> None:
-        """A pose of the nozzle at robot time `robot_t` (in order; earlier ones are ignored).
-        None stamped past the end is taken; the first one is kept for `reckon_end`."""
-        if self.end_robot_t is not None and robot_t > self.end_robot_t:
-            if self._after_end is None:
-                self._after_end = np.asarray(position_mm, dtype=np.float64)
-            return
-        if robot_t < self.start_robot_t:
-            if robot_t >= self.start_robot_t - START_LOOKBACK_S:
-                self._before_start = np.asarray(position_mm, dtype=np.float64)
+        """A pose of the nozzle at robot time `robot_t` (in order; earlier ones are ignored)."""
+        if robot_t < self.start_robot_t or (self.end_robot_t is not None
+                                             and robot_t > self.end_robot_t):
             return
         if self._t and robot_t <= self._tip[0]:  # type: ignore[index]
             return
         p = np.asarray(position_mm, dtype=np.float64)
         self._tip = (robot_t, p)
         if not self._t:
-            if self._before_start is not None and robot_t - self.start_robot_t > STALL_S:
-                # the first pose came late (a stalled tick): the nozzle left the start, where
-                # it stood at BEAD_START, before it; s = 0 is there, not where this pose is
-                # (else every mark shifts, and the bead's end falls short by as much)
-                self._append(self.start_robot_t, self._before_start, 0.0)
-                self.add_pose(robot_t, p)
-                return
             self._append(robot_t, p, 0.0)
             return
         step = float(np.linalg.norm(p - self._p[-1]))
@@ -127,34 +111,23 @@ class BeadTrack:
             t, p = self._tip
             self._append(t, p, self._s[-1] + float(np.linalg.norm(p - self._p[-1])))
 
-    def reckon_end(self) -> float:
+    def reckon_end(self, pose_gap_s: float = POSE_GAP_S) -> float:
         """Called once the ended bead's poses are all in (it closes): the mm the nozzle may
         have gone past its last pose before the end (0: none missing).
 
         A robot whose pose ticks stall across a bead's end (a busy controller or PC: 0.45 s
         was seen under a CPU hog) sends its next pose stamped past the end, which the path
         must not take; the path then stops short, and the marks beyond were never made,
-        neither a slice nor a gap. How far the nozzle went: how far the first pose after the
-        end lies along the path's last direction (the nozzle stops at a bead's end, then
-        lifts or moves across; it does not go on along the bead), or, before that pose has
-        come, its last speed for the time between its last pose and the end (the speed of
-        the last vertices is too noisy to bound a decelerating stop: it fell 0.4 mm short).
-        `end_tolerance_mm` still applies beyond it (the path's own sampling short-fall): the
-        marks up to there are made (placed at the path's end), for the scheduler to count
-        as unplaced (a `pose_gap`)."""
+        neither a slice nor a gap. At its last speed for the time between its last pose and
+        the end, the nozzle went at most this far: the marks up to there are made (placed at
+        the path's end), for the scheduler to count as unplaced (a `pose_gap`)."""
         end = self.end_robot_t
-        if end is None or len(self._t) < 2 or end - self._t[-1] <= STALL_S:
-            return 0.0  # no stall: the path reaches the end (end_tolerance_mm covers the rest)
+        if end is None or len(self._t) < 2 or end - self._t[-1] <= pose_gap_s:
+            return 0.0
         dt = self._t[-1] - self._t[-2]
         speed = (self._s[-1] - self._s[-2]) / dt if dt > 0 else 0.0
-        reach = max(speed * (end - self._t[-1]), 0.0)
-        if self._after_end is not None:
-            chord = self._p[-1] - self._p[-2]
-            n = float(np.linalg.norm(chord[:2]))
-            if n > 0:
-                reach = max(float((self._after_end - self._p[-1])[:2] @ (chord[:2] / n)), 0.0)
-        self._end_short_mm = reach
-        return reach
+        self._end_short_mm = max(speed * (end - self._t[-1]), 0.0)
+        return self._end_short_mm
 
     # --- reading --------------------------------------------------------------------------
 
