@@ -32,7 +32,10 @@ async def test_a_slow_consumer_gets_the_newest_frame_and_the_rest_are_counted() 
     slot = LatestFrameSlot()
     pump = CameraPump(cam, slot, read_timeout_s=0.5)
     pump.start_reading()
-    await asyncio.sleep(0.3)  # the loop busy elsewhere: frames pile up in the slot
+    # the loop busy elsewhere: frames pile up in the slot (however long three take here)
+    deadline = asyncio.get_running_loop().time() + 30.0
+    while slot.offered < 3 and asyncio.get_running_loop().time() < deadline:
+        await asyncio.sleep(0.05)
     frame = await slot.get()
     await asyncio.to_thread(pump.stop)
     await asyncio.sleep(0.05)  # the hand-overs already scheduled run

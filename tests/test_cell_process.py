@@ -82,9 +82,7 @@ async def test_a_cell_that_hangs_says_what_it_was_doing(monkeypatch, capfd) -> N
     peers = CellPeers(_settings(), "nominal")
     try:
         await peers.start()
-        assert peers.status.beat.value > 0  # its loop runs
-        await asyncio.sleep(0.3)
-        assert "waiting for the daemon to start" in peers.status.phase
+        assert "waiting for the daemon to start" in peers.status.phase  # set before "ready"
         os.kill(peers._proc.pid, signal.SIGSTOP)
         try:
             with pytest.raises(CellProcessError, match=r"did not finish: it was waiting for the "

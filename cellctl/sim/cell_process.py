@@ -279,9 +279,9 @@ async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings
     try:
         status.enter("starting the camera (its render worker)")
         await asyncio.to_thread(camera.start)
+        status.enter("waiting for the daemon to start (idle)")  # before "ready": in this order
         ctl.send(("ready", valve.port, camera.info))
         streamer.start()
-        status.enter("waiting for the daemon to start (idle)")
         message = await asyncio.to_thread(ctl.recv)
         if message[0] != "robot":  # stopped before a job (the daemon did not start)
             ctl.send(("result", process.beads, 0.0))
