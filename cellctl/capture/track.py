@@ -202,7 +202,7 @@ class BeadTrack:
         # An ended bead's last mark may lie a hair past the sampled length: samples cut the
         # corners of the path (at most 0.04 mm a corner at 250 Hz and 30 mm/s), so the bead's
         # true length can be a multiple of the spacing while the sampled one falls short.
-        final_to = (self.length_mm + self.end_tolerance_mm + self._end_short_mm if self.ended
+        final_to = (self._ended_length_mm if self.ended
                     else self.length_mm - max(self.tangent_mm, self.corner_reach_mm))
         while True:
             s_mark = self._next_index * self.spacing_mm
@@ -219,5 +219,10 @@ class BeadTrack:
         """How many marks the bead has, once ended (0, spacing, ... up to its length)."""
         if not self._s:
             return 0
-        return int(math.floor((self.length_mm + self.end_tolerance_mm + self._end_short_mm)
-                              / self.spacing_mm)) + 1
+        return int(math.floor(self._ended_length_mm / self.spacing_mm)) + 1
+
+    @property
+    def _ended_length_mm(self) -> float:
+        """How far an ended bead's marks go: its sampled length, the sampling's short-fall
+        (`end_tolerance_mm`) and a pose stall's (`reckon_end`)."""
+        return self.length_mm + self.end_tolerance_mm + self._end_short_mm
