@@ -22,15 +22,10 @@ from cellctl.link.protocol import (
     FLAG_HELD,
     FLAG_JOB_ACTIVE,
     PROTOCOL_VERSION,
-    BeadEnd,
-    BeadStart,
     DaemonHeartbeat,
     Direction,
     Hello,
     Hold,
-    JobEnd,
-    JobStart,
-    LayerStart,
     Message,
     Pose,
     ProtocolError,
@@ -227,18 +222,7 @@ class _Session:
     def _event_message(self, ev: MotionEvent, t_s: int, t_us: int) -> Message:
         n = self.event_no
         self.event_no += 1
-        if ev.kind == "job_start":
-            return JobStart(t_s, t_us, n, "fake-job")
-        if ev.kind == "job_end":
-            return JobEnd(t_s, t_us, n)
-        if ev.kind == "layer_start":
-            return LayerStart(t_s, t_us, n, int(ev.layer or 0))
-        bead = ev.bead
-        assert bead is not None
-        if ev.kind == "bead_start":
-            return BeadStart(t_s, t_us, n, bead.id, bead.width_mm, bead.height_mm, bead.layer,
-                             bead.nominal_flow)
-        return BeadEnd(t_s, t_us, n, bead.id)
+        return self.robot.traj.event_message(ev, t_s, t_us, n)
 
     async def stream(self, events: list[MotionEvent], faults: list[str]) -> bool:
         """Stream poses (and due events) until the job is done (True) or the link breaks."""
@@ -271,9 +255,10 @@ class _Session:
                 if ev.kind == "bead_start" and robot._held:
                     break  # a hold is honoured at the next bead start
                 events.pop(0)
-                # stamped when it happened, as the motion task stamps it at the point (RAPID
-                # CC_Push after WaitRob \InPos), not when this tick carries it: a tick late by
-                # a held-up thread would otherwise start the bead's arc length mid-bead. An
+                # stamped when it happened, not when this tick carries it. (RAPID's link task
+                # stamps an event at the first cycle that sees it, up to a cycle late or more
+                # when that task is held up; the position the event carries, read by the motion
+                # task at the point, keeps the bead's arc length where it is either way.) An
                 # event due before the last tick was held back (a hold): stamped now.
                 ev_pc = robot.pc_time(ev.t)
                 ev_s, ev_us, _ = self._stamp(ev_pc if ev_pc > last_pc_t else pc_t)

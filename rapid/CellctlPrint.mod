@@ -8,8 +8,8 @@ MODULE CellctlPrint
   ! Timing: RAPID runs ahead of the robot (the planner queues moves), so an event queued after a
   ! move with a zone would be stamped before the robot gets there. The bead, layer and job-end
   ! procedures therefore WaitRob \InPos first: the robot stops on that point, as a bead start or
-  ! end usually does anyway. \NoSync skips the wait; the event is then early by up to the motion
-  ! queue and the daemon has to place it by position.
+  ! end usually does anyway. \NoSync skips the wait; the event, and the position it carries, are
+  ! then early by up to the motion queue.
   !
   ! Hold: a HOLD from the daemon sets ccHold; motion is held only at hold points, which are the
   ! start of a job, a layer and a bead (and CellctlHoldPoint wherever the program calls it), with
@@ -59,14 +59,22 @@ MODULE CellctlPrint
   PROC CellctlBeadStart(num beadId, num targetWidth, num targetHeight, num layer, num nominalFlow
       \switch NoSync)
     ! Call with the robot on the bead's first point and the flow still off; start the flow after.
+    ! The event carries where the tool stands: the daemon starts the bead's arc length there,
+    ! even when the link task's pose ticks are late (a busy controller).
+    VAR robtarget here;
     IF NOT Present(NoSync) WaitRob \InPos;
     CellctlHoldPoint;
-    CC_PushBeadStart beadId, targetWidth, targetHeight, layer, nominalFlow;
+    here := CRobT(\Tool:=ccTool \WObj:=ccWObj);
+    CC_PushBeadStart beadId, targetWidth, targetHeight, layer, nominalFlow, here.trans.x,
+      here.trans.y, here.trans.z;
   ENDPROC
 
   PROC CellctlBeadEnd(num beadId \switch NoSync)
+    ! The event carries where the tool stands, as at the start: the bead's end, exactly.
+    VAR robtarget here;
     IF NOT Present(NoSync) WaitRob \InPos;
-    CC_PushBeadEnd beadId;
+    here := CRobT(\Tool:=ccTool \WObj:=ccWObj);
+    CC_PushBeadEnd beadId, here.trans.x, here.trans.y, here.trans.z;
   ENDPROC
 
   PROC CellctlHoldPoint()

@@ -160,3 +160,24 @@ def test_a_pose_stall_across_the_bead_end_is_a_gap_not_a_lost_mark() -> None:
     assert [(g.first_index, g.last_index, g.reason) for g in gaps] == [
         (0, 6, GapReason.BEAD_END), (7, 8, GapReason.POSE_GAP)]  # 17.5 and 20 mm: unseen
     assert sched.counters.marks == 9 == sched.counters.gap_marks
+
+
+def test_bead_events_that_say_where_the_tool_stood_cover_pose_stalls_at_both_ends() -> None:
+    """Protocol 2: BEAD_START and BEAD_END carry the tool's position. Pose ticks stalled for
+    the first 60 ms and the last 200 ms of a 20 mm bead, and the reader ran ahead past the
+    end before BEAD_END came: every mark of the 20 mm is made once, none past the end."""
+    sched, buffer, clock = _scheduler()
+    for i in range(500):
+        _pose(buffer, clock, i, 0.0)
+    sched.bead_start(BeadInfo(1, 0, 6.0, 2.0), 500 / 250.0, np.array([0.0, 0.0, 2.0]))
+    for i in range(515, 701):  # 20 mm/s from y = 0 at 2.0 s; nothing until 2.06 s, nor after 16 mm
+        _pose(buffer, clock, i, 20.0 * (i - 500) / 250.0)
+    for i in range(760, 900):  # the tool went on past the end (20 mm at 3.0 s), then stopped
+        _pose(buffer, clock, i, 20.0 * (min(i, 875) - 500) / 250.0)  # to 30 mm
+    sched.sync_poses()  # a frame offered before BEAD_END was handled
+    sched.bead_end(1, 750 / 250.0, np.array([0.0, 20.0, 2.0]))
+    sched.finish()
+    gaps = sched.take_gaps()
+    assert [(g.first_index, g.last_index, g.reason) for g in gaps] == [
+        (0, 8, GapReason.BEAD_END)]  # no frames in this test: 0..20 mm, all unmeasured
+    assert sched.counters.marks == 9 == sched.counters.gap_marks

@@ -154,3 +154,54 @@ def test_a_pose_stall_across_the_end_still_counts_the_last_marks() -> None:
     assert short.reckon_end() == 0.0
     marks += short.new_marks()
     assert [m.index for m in marks] == list(range(20)) and short.marks_total() == 20
+
+
+def accelerating(t0: float, seconds: float, accel: float = 1000.0, speed: float = 40.0,
+                 rate: float = 250.0):
+    """From rest at y = 0 at t0: up to `speed` at `accel`, then on (what the fake IRC5 plans)."""
+    t = t0 + np.arange(int(seconds * rate) + 1) / rate
+    u = t - t0
+    ramp = speed / accel
+    y = np.where(u < ramp, 0.5 * accel * u**2, 0.5 * speed * ramp + speed * (u - ramp))
+    return t, np.column_stack([np.zeros_like(t), y, np.full_like(t, 2.0)])
+
+
+def test_a_pose_stall_across_the_start_neither_shortens_the_bead_nor_moves_its_marks() -> None:
+    """CI (stop 19): the pose ticks stalled for the first 60 ms of a 40 mm bead, the tool
+    already 1.6 mm along at the next one; the path started there, so the bead was 38.4 mm and
+    its last mark was neither a slice nor a gap. BEAD_START now says where the tool stood
+    (protocol 2): the path starts there, the marks sit where the bead does."""
+    t, pos = accelerating(100.0, 1.02)  # 40 mm by t = 101.02 s
+    stalled = t >= 100.06
+    track = BeadTrack(INFO, 100.0, 2.5, start_position_mm=np.array([0.0, 0.0, 2.0]))
+    marks = feed(track, t[stalled], pos[stalled])
+    track.end(float(t[-1]))
+    marks += track.new_marks()
+    assert [m.index for m in marks] == list(range(17)) and track.marks_total() == 17
+    for m in marks:
+        np.testing.assert_allclose(m.position_mm, [0.0, m.s_mm, 2.0], atol=1e-6)
+    # without the event's position the same poses lose the last mark: what CI saw
+    blind = BeadTrack(INFO, 100.0, 2.5)
+    feed(blind, t[stalled], pos[stalled])
+    blind.end(float(t[-1]))
+    assert blind.marks_total() == 16
+
+
+def test_a_pose_stall_across_the_end_with_the_end_position_keeps_every_mark_in_place() -> None:
+    """BEAD_END says where the tool stood: the path runs on from the last pose to it, so the
+    marks past the stall are made at their place (no reckoning from the last speed, no gap),
+    and poses the reader took past the end are not the bead's."""
+    t, pos = line(speed=25.0, seconds=2.4)  # the tool goes on past 50 mm (a lift, a travel)
+    before = t <= 101.92  # the last pose before the stall: 48 mm
+    after = t >= 102.1
+    track = BeadTrack(INFO, 100.0, 2.5, start_position_mm=pos[0])
+    marks = feed(track, t[before], pos[before])
+    early = feed(track, t[after], pos[after])  # stamped past the end, taken before BEAD_END
+    track.end(102.0, np.array([0.0, 50.0, 2.0]))
+    assert [m.index for m in early] == list(range(18, 23))  # to 55 mm: 52.5 and 55 are not
+    # the bead's (the scheduler drops them, _withdraw_past_end)
+    marks += [m for m in early if m.index < track.marks_total()] + track.new_marks()
+    assert track.length_mm == pytest.approx(50.0) and track.reckon_end() == 0.0
+    assert [m.index for m in marks] == list(range(21)) and track.marks_total() == 21
+    np.testing.assert_allclose(marks[-1].position_mm, [0.0, 50.0, 2.0], atol=1e-6)
+    assert marks[-1].robot_t == pytest.approx(102.0)

@@ -90,12 +90,12 @@ async def test_a_cell_that_hangs_says_what_it_was_doing(monkeypatch, capfd) -> N
                 await peers.finish()
         finally:
             os.kill(peers._proc.pid, signal.SIGCONT)
-        # continued, it shows where it was (faulthandler) and still finishes when told
+        # continued, it shows where it was (its threads' stacks) and still finishes when told
         outcome = await peers.finish()
         assert outcome.beads == {}
     finally:
         peers.close()
-    assert "most recent call first" in capfd.readouterr().err  # its stacks, on its stderr
+    assert "the simulated cell's threads, each stack" in capfd.readouterr().err  # on its stderr
 
 
 @pytest.mark.timeout(120)

@@ -23,7 +23,7 @@ from lark import Lark, Token, Tree
 from lark.exceptions import UnexpectedEOF, UnexpectedInput
 
 from cellctl.link import MESSAGES, Direction, decode, encode
-from cellctl.link.protocol import EVENT_WRAP, MAX_TEXT, Message, Wire
+from cellctl.link.protocol import EVENT_WRAP, MAX_TEXT, PROTOCOL_VERSION, Message, Wire
 from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -753,7 +753,7 @@ def samples(cls: type[Message]) -> list[Message]:
         values = []
         for s in cls.FIELDS:
             if s.version:
-                values.append(1)
+                values.append(PROTOCOL_VERSION)
             elif s.wire is Wire.TEXT:
                 values.append({"lo": "", "hi": "\xe9" + "x" * (MAX_TEXT - 2) + "~", "mid": "job 7"}[pick])
             elif s.name.startswith("q"):
@@ -832,12 +832,12 @@ def test_events_pushed_in_the_motion_task_arrive_as_python_messages(cls: type[Me
 
 def test_a_bad_event_argument_is_dropped_with_a_message_and_leaves_a_gap(rapid: Rapid) -> None:
     rapid.set("ccEvCount", 5)
-    rapid.call("CC_PushBeadStart", 3, 0.0, 2.0, 1, 10.0)  # width 0 is not a bead
-    rapid.call("CC_PushBeadEnd", 2.5)  # ids are integers
+    rapid.call("CC_PushBeadStart", 3, 0.0, 2.0, 1, 10.0, 0.0, 0.0, 0.0)  # width 0: not a bead
+    rapid.call("CC_PushBeadEnd", 2.5, 0.0, 0.0, 0.0)  # ids are integers
     assert rapid.get("ccEvWr") == 0 and rapid.get("ccEvCount") == 7
     assert any("BEAD_START.target_width" in line for line in rapid.output)
     assert any("BEAD_END.bead_id" in line for line in rapid.output)
-    rapid.call("CC_PushBeadEnd", 2)
+    rapid.call("CC_PushBeadEnd", 2, 0.0, 0.0, 0.0)
     raw = Cell("rawbytes", RawBytes())
     rapid.call("CC_PackEvent", raw, 0, 1, 2, 1)
     assert decode(bytes(raw.value.data)).message.event == 7  # 5 and 6 were dropped: the daemon sees a gap

@@ -53,7 +53,7 @@ def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) 
     for bead, marks in expected.items():
         got = sorted(r["index"] for r in slices if r["bead_id"] == bead)
         missed = sum(g["marks"] for g in gaps if g["bead_id"] == bead)
-        assert len(got) + missed == marks, (bead, got, gaps)
+        assert len(got) + missed == marks, (bead, sorted(set(range(marks)) - set(got)), gaps)
         assert len(got) == len(set(got))
     assert len(slices) >= 38, gaps  # a lost frame may leave a gap, never a silent hole
     ok = [r for r in slices if r["ok"]]
@@ -206,3 +206,13 @@ def test_plane_calibration_on_a_recorded_frame_finds_the_mount_error(tmp_path: P
     assert float(again.split("tilt ")[1].split(" deg")[0]) < 0.02
     assert abs(float(again.split("offset ")[1].split(" mm")[0])) < 0.05
     assert yaml.safe_load(config.read_text())["camera"]["plane_correction"]
+
+
+def test_a_recording_from_before_protocol_2_says_so() -> None:
+    from cellctl.capture.replay import message_from
+
+    old = {"k": "event", "type": "BEAD_END", "t_s": 1, "t_us": 0, "event": 3, "bead_id": 7}
+    with pytest.raises(RecordingError, match=r"BEAD_END event .* lacks x, y, z: .*older robot "
+                                             r"protocol"):
+        message_from(old)
+    assert message_from({**old, "x": 1.0, "y": 2.0, "z": 3.0}).position_mm == (1.0, 2.0, 3.0)

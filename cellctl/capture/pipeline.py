@@ -109,9 +109,9 @@ class CapturePipeline:
                             msg.nominal_flow)
             self._beads[msg.bead_id] = _BeadState(info, shape=fixed_shape(self.settings.profiler))
             self._current = msg.bead_id
-            self.scheduler.bead_start(info, msg.robot_time)
+            self.scheduler.bead_start(info, msg.robot_time, np.array(msg.position_mm))
         elif isinstance(msg, BeadEnd):
-            self.scheduler.bead_end(msg.bead_id, msg.robot_time)
+            self.scheduler.bead_end(msg.bead_id, msg.robot_time, np.array(msg.position_mm))
         elif isinstance(msg, JobEnd):
             self.scheduler.job_end(msg.robot_time)
         self._emit_gaps()

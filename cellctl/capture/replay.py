@@ -30,6 +30,12 @@ def message_from(line: dict[str, Any]) -> Message:
     cls = MESSAGE_BY_NAME.get(line.get("type", ""))
     if cls is None or not cls.EVENT:
         raise RecordingError(f"event line of unknown type {line.get('type')!r}")
+    missing = [f.name for f in cls.FIELDS if f.name not in line]
+    if missing:
+        raise RecordingError(
+            f"{cls.NAME} event in the recording lacks {', '.join(missing)}: it was recorded with "
+            f"an older robot protocol (protocol 2's BEAD_START and BEAD_END carry the tool's x, "
+            f"y, z); record it again with this cellctl")
     try:
         return cls(**{f.name: line[f.name] for f in cls.FIELDS})
     except (KeyError, TypeError, ProtocolError) as exc:

@@ -121,19 +121,32 @@ class CaptureScheduler:
 
     # --- robot events ---------------------------------------------------------------------
 
-    def bead_start(self, info: BeadInfo, robot_t: float) -> None:
+    def bead_start(self, info: BeadInfo, robot_t: float,
+                   position_mm: np.ndarray | None = None) -> None:
+        """A bead starts at `robot_t`, where the tool stands (`position_mm`, BEAD_START's)."""
         self.sync_poses()
         for bead in self._open:  # a new bead closes the ones before it
             self._close(bead)
-        self._open = [_Open(BeadTrack(info, robot_t, self.cfg.spacing_mm))]
+        self._open = [_Open(BeadTrack(info, robot_t, self.cfg.spacing_mm,
+                                      start_position_mm=position_mm))]
         self._feed(self._open[-1])
 
-    def bead_end(self, bead_id: int, robot_t: float) -> None:
+    def bead_end(self, bead_id: int, robot_t: float,
+                 position_mm: np.ndarray | None = None) -> None:
         self.sync_poses()
         for bead in self._open:
             if bead.track.info.bead_id == bead_id and not bead.track.ended:
-                bead.track.end(robot_t)
+                bead.track.end(robot_t, position_mm)
+                self._withdraw_past_end(bead)
                 self._collect(bead)
+
+    def _withdraw_past_end(self, bead: _Open) -> None:
+        """Marks made from poses stamped after the end, before BEAD_END came, are not the
+        bead's (never measured: the window is further behind than the reader runs ahead)."""
+        total = bead.track.marks_total()
+        keep = deque(m for m in bead.pending if m.index < total)
+        self.counters.marks -= len(bead.pending) - len(keep)
+        bead.pending = keep
 
     def job_end(self, robot_t: float) -> None:
         """The job ended: a bead still being laid ends here. The beads stay open to take the

@@ -55,8 +55,12 @@ class BeadTrack:
     """Arc length along one bead from the poses received since its BEAD_START."""
 
     def __init__(self, info: BeadInfo, start_robot_t: float, spacing_mm: float, *,
+                 start_position_mm: np.ndarray | None = None,
                  min_step_mm: float = 0.05, tangent_mm: float = 1.0,
                  end_tolerance_mm: float = 0.25, corner_reach_mm: float | None = None) -> None:
+        """`start_position_mm`: where BEAD_START says the tool stood (protocol 2). The path
+        starts there, so pose ticks late across the start (a busy controller or PC) neither
+        shorten the bead nor shift its marks; without it the path starts at the first pose."""
         if not spacing_mm > 0:
             raise ValueError(f"spacing_mm must be > 0, got {spacing_mm}")
         self.info = info
@@ -75,6 +79,8 @@ class BeadTrack:
         self._next_index = 0  # the next mark to emit
         self._tip: tuple[float, np.ndarray] | None = None  # latest pose, maybe not a vertex
         self._end_short_mm = 0.0  # how far the nozzle may have gone past the last pose
+        if start_position_mm is not None:
+            self._place(start_robot_t, start_position_mm)
 
     # --- feeding --------------------------------------------------------------------------
 
@@ -94,6 +100,16 @@ class BeadTrack:
         if step >= self.min_step_mm:
             self._append(robot_t, p, self._s[-1] + step)
 
+    def _place(self, robot_t: float, position_mm: np.ndarray) -> None:
+        """A vertex the robot reported with an event (where the tool stood): taken whatever
+        its distance from the last, and newer poses only after it."""
+        p = np.asarray(position_mm, dtype=np.float64)
+        while self._t and self._t[-1] >= robot_t:  # poses stamped at or after the event (the
+            self._t.pop(), self._p.pop(), self._s.pop()  # reader ran ahead): the event rules
+        s = self._s[-1] + float(np.linalg.norm(p - self._p[-1])) if self._t else 0.0
+        self._append(robot_t, p, s)
+        self._tip = (robot_t, p)
+
     def _append(self, t: float, p: np.ndarray, s: float) -> None:
         self._t.append(t)
         self._p.append(p)
@@ -104,10 +120,17 @@ class BeadTrack:
         """Robot time of the newest pose taken (the start, before any)."""
         return self._tip[0] if self._tip is not None else self.start_robot_t
 
-    def end(self, robot_t: float) -> None:
-        """BEAD_END at `robot_t`: the last pose counts as a vertex, nothing after it."""
+    def end(self, robot_t: float, position_mm: np.ndarray | None = None) -> None:
+        """BEAD_END at `robot_t`: the last pose counts as a vertex, nothing after it; then, if
+        the event says where the tool stood (protocol 2), that point, so a pose stall across
+        the end loses no length (the path takes the chord from the last pose to it)."""
         self.end_robot_t = robot_t
-        if self._tip is not None and self._t and self._tip[0] > self._t[-1]:
+        if position_mm is not None and self._t:
+            self._place(robot_t, position_mm)
+            # marks made from poses past the end (the reader ran ahead of the event) are not
+            # the bead's: the scheduler drops those at and beyond marks_total()
+            self._next_index = min(self._next_index, self.marks_total())
+        elif self._tip is not None and self._t and self._tip[0] > self._t[-1]:
             t, p = self._tip
             self._append(t, p, self._s[-1] + float(np.linalg.norm(p - self._p[-1])))
 

@@ -40,6 +40,7 @@ from typing import Literal
 import numpy as np
 
 from cellctl.link.jobs import Bead, Job
+from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerStart, Message
 
 TOOL_DOWN = np.array([0.0, 0.0, 1.0, 0.0])
 
@@ -171,6 +172,24 @@ class Trajectory:
     def path_length_mm(self) -> float:
         """Planned length of every move, travel included."""
         return float(sum(p.length_mm for p in self.profiles))
+
+    def event_message(self, ev: MotionEvent, t_s: int, t_us: int, number: int,
+                      job_name: str = "fake-job") -> Message:
+        """The link message the print program sends for `ev`, stamped (t_s, t_us): a bead's
+        start and end carry where the tool stands then, as CRobT reads it in the motion task."""
+        if ev.kind == "job_start":
+            return JobStart(t_s, t_us, number, job_name)
+        if ev.kind == "job_end":
+            return JobEnd(t_s, t_us, number)
+        if ev.kind == "layer_start":
+            return LayerStart(t_s, t_us, number, int(ev.layer or 0))
+        bead = ev.bead
+        assert bead is not None, ev
+        x, y, z = map(float, self.position_at(ev.t))
+        if ev.kind == "bead_start":
+            return BeadStart(t_s, t_us, number, bead.id, bead.width_mm, bead.height_mm,
+                             bead.layer, bead.nominal_flow, x, y, z)
+        return BeadEnd(t_s, t_us, number, bead.id, x, y, z)
 
     def position_at(self, t: float) -> np.ndarray:
         """The tool at time t: the samples interpolated (they follow the blended path, so this

@@ -18,7 +18,7 @@ from typing import Any, ClassVar, Literal
 
 # --- the one place for versions and limits -------------------------------------------------------------
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 """Bumped on any change of layout or meaning; HELLO and WELCOME carry it at a fixed offset forever."""
 MAX_FRAME = 1024
 """Whole frame, header included: a RAPID `rawbytes` holds 1024 bytes."""
@@ -232,6 +232,19 @@ class _Timed:
         return self.t_s + self.t_us * 1e-6
 
 
+class _Placed:
+    """Events that say where the tool stands (x, y, z in the job's work object)."""
+
+    __slots__ = ()
+    x: float
+    y: float
+    z: float
+
+    @property
+    def position_mm(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.z)
+
+
 def _checked(message: str, spec: FieldSpec, value: Any) -> Any:
     """The value as the wire carries it, or ProtocolError. The common case (a valid number)
     takes no string formatting: this runs for every field of every frame, 250 times a second."""
@@ -411,8 +424,8 @@ class LayerStart(_Timed, Message):
 
 
 @_message(0x13, "BEAD_START", R2D, event=True)
-class BeadStart(_Timed, Message):
-    """CellctlBeadStart: a bead begins here, with the geometry the controller should hold it to."""
+class BeadStart(_Timed, _Placed, Message):
+    """CellctlBeadStart: a bead begins here (when, and where the tool stands), and its geometry."""
 
     t_s: int = _t_s()
     t_us: int = _t_us()
@@ -423,16 +436,24 @@ class BeadStart(_Timed, Message):
     layer: int = _u32("layer number", hi=RAPID_INT_MAX)
     nominal_flow: float = _f32("feed-forward flow set-point, in the unit of the cell's flow actuator", 0.0,
                                FLOW_MAX)
+    x: float = _f32("TCP x where the bead starts (CRobT in the motion task)", -POSITION_LIMIT_MM,
+                    POSITION_LIMIT_MM, "mm")
+    y: float = _f32("TCP y where the bead starts", -POSITION_LIMIT_MM, POSITION_LIMIT_MM, "mm")
+    z: float = _f32("TCP z where the bead starts", -POSITION_LIMIT_MM, POSITION_LIMIT_MM, "mm")
 
 
 @_message(0x14, "BEAD_END", R2D, event=True)
-class BeadEnd(_Timed, Message):
-    """CellctlBeadEnd: the bead ends here."""
+class BeadEnd(_Timed, _Placed, Message):
+    """CellctlBeadEnd: the bead ends here (when and where the tool stands)."""
 
     t_s: int = _t_s()
     t_us: int = _t_us()
     event: int = _event()
     bead_id: int = _u32("bead id given by the print program", hi=RAPID_INT_MAX)
+    x: float = _f32("TCP x where the bead ends (CRobT in the motion task)", -POSITION_LIMIT_MM,
+                    POSITION_LIMIT_MM, "mm")
+    y: float = _f32("TCP y where the bead ends", -POSITION_LIMIT_MM, POSITION_LIMIT_MM, "mm")
+    z: float = _f32("TCP z where the bead ends", -POSITION_LIMIT_MM, POSITION_LIMIT_MM, "mm")
 
 
 @_message(0x81, "WELCOME", D2R)

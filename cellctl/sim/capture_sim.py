@@ -143,9 +143,11 @@ def simulate_capture(traj: Trajectory, settings: Settings, K: np.ndarray,
             if ev.kind == "bead_start":  # type: ignore[union-attr]
                 b = ev.bead  # type: ignore[union-attr]
                 scheduler.bead_start(BeadInfo(b.id, b.layer, b.width_mm, b.height_mm,
-                                              b.nominal_flow), robot(ev.t))  # type: ignore[union-attr]
+                                              b.nominal_flow), robot(ev.t),  # type: ignore[union-attr]
+                                     traj.position_at(ev.t))  # type: ignore[union-attr]
             elif ev.kind == "bead_end":  # type: ignore[union-attr]
-                scheduler.bead_end(ev.bead.id, robot(ev.t))  # type: ignore[union-attr]
+                scheduler.bead_end(ev.bead.id, robot(ev.t),  # type: ignore[union-attr]
+                                   traj.position_at(ev.t))  # type: ignore[union-attr]
             elif ev.kind == "job_end":  # type: ignore[union-attr]
                 scheduler.finish()
         else:

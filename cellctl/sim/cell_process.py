@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import faulthandler
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -165,7 +165,7 @@ class CellPeers:
     def _hung(self, what: str, why: str) -> None:
         """Raise for a process that stopped answering, after it wrote its threads' stacks."""
         with contextlib.suppress(OSError, ValueError):
-            os.kill(self._proc.pid, signal.SIGUSR1)  # faulthandler, registered in _serve
+            os.kill(self._proc.pid, signal.SIGUSR1)  # _write_stacks, registered in _serve
             time.sleep(0.2)
         raise CellProcessError(f"the simulated cell's process did not {what}: it was "
                                f"{self.status.phase} and {why} (its threads' stacks are on "
@@ -208,8 +208,23 @@ class CellPeers:
 
 # --- the cell's side -------------------------------------------------------------------------
 
+def _write_stacks(signum: int, frame: Any) -> None:
+    """Every thread's stack on stderr: the daemon's side asks on a hang (SIGUSR1). A Python
+    handler, run by the main thread between bytecodes (a blocking call returns EINTR for it),
+    not faulthandler's: its C handler walks the other threads' frames while they run, and
+    took the process down with a SIGSEGV once (CI, test_a_cell_that_hangs_says_...)."""
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    out = ["the simulated cell's threads, each stack most recent call last:"]
+    for ident, top in sys._current_frames().items():
+        out.append(f"thread {names.get(ident, ident)}:")
+        out.extend(line.rstrip("\n") for line in traceback.format_stack(top))
+    print("\n".join(out), file=sys.stderr, flush=True)
+
+
 def _serve(ctl: Connection, frames: Connection, status: CellStatus, spec: dict[str, Any]) -> None:
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the daemon's side asks on a hang
+    signal.signal(signal.SIGUSR1, _write_stacks)
     status.enter("loading the settings")
     if spec["cpus"]:  # before any thread: they, and the render worker, inherit it
         os.sched_setaffinity(0, spec["cpus"])

@@ -36,7 +36,7 @@ from cellctl.control.slices import (  # noqa: F401  (re-exported for callers)
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import MotionEvent, Trajectory
 from cellctl.link.pose_buffer import PoseSample
-from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, LayerStart, Message
+from cellctl.link.protocol import Message
 from cellctl.link.server import pose_state
 from cellctl.sim.capture_sim import camera_info_for
 from cellctl.sim.process import AREA_FACTOR, ProcessSim
@@ -58,19 +58,12 @@ class LoopResult:
     scene: TrajectoryScene | None = None
 
 
-def _message(ev: MotionEvent, robot_t: float, number: int) -> Message | None:
+def _message(traj: Trajectory, ev: MotionEvent, robot_t: float, number: int) -> Message | None:
+    """The event as the daemon gets it (JOB_START is the link's business, not the pipeline's)."""
+    if ev.kind == "job_start":
+        return None
     t_s, t_us = int(robot_t), int(round((robot_t - int(robot_t)) * 1e6)) % 1_000_000
-    if ev.kind == "bead_start":
-        b = ev.bead
-        return BeadStart(t_s, t_us, number, b.id, b.width_mm, b.height_mm, b.layer,
-                         b.nominal_flow)
-    if ev.kind == "bead_end":
-        return BeadEnd(t_s, t_us, number, ev.bead.id)
-    if ev.kind == "layer_start":
-        return LayerStart(t_s, t_us, number, ev.layer)
-    if ev.kind == "job_end":
-        return JobEnd(t_s, t_us, number)
-    return None
+    return traj.event_message(ev, t_s, t_us, number)
 
 
 def target_area(bead: Bead, shape: str = "parabolic") -> float:
@@ -134,7 +127,7 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
             pose_i += 1
         while ev_i < len(events) and events[ev_i].t + LATENCY_S <= now:
             ev = events[ev_i]
-            msg = _message(ev, robot_offset + ev.t, number)
+            msg = _message(traj, ev, robot_offset + ev.t, number)
             number += 1
             if ev.kind == "bead_start":
                 b = ev.bead
