@@ -4,8 +4,9 @@ loop beside it: one row each, the figures `cellctl simulate SCENARIO --json` pri
 Targets (issue 6): the 2-layer, 10-bead job in <= 60 s here; every mark of the job a slice
 or a gap in every scenario. The width figures are the truth the process laid against the
 job's target (the "settled" one leaves out the second after each edge of a disturbance),
-a bead width in from each end; the ends they leave out are scored beside them (issue 14):
-start / end = mean |laid width - target| over each bead's first / last bead width.
+half a bead width in from each end (the end caps, whose blobs no target describes); the ends
+are scored beside them (issue 14): start / end = mean |laid width - target| over each bead's
+first / last bead width, caps included.
 Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
 """
 

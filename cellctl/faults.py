@@ -111,6 +111,14 @@ CATALOGUE: dict[str, FaultSpec] = {
         "(the camera stopped, the profiler fails on every slice, or the bead left the view).",
         "Check the camera and the recent CAPTURE_GAP and slice faults; flow control resumes "
         "by itself with the next usable slice or bead."),
+    "CONTROL_START_LATE": FaultSpec(
+        "warning", "A bead started before its flow was up at the nozzle.",
+        "After BEAD_START the valve model did not reach control.start_ready of the bead's "
+        "flow within control.start_max_wait_s: the slew limit (control.slew_per_s) or the "
+        "actuator's maximum is too low for the bead, or actuator.lag_s / dead_time_s are "
+        "longer than the wait allows. BEAD_GO was sent anyway.",
+        "Check the bead's first slices; raise control.slew_per_s or control.start_max_wait_s, "
+        "or check the valve's lag and dead time (docs/control.md, the start)."),
     "CONTROL_LINK_LOST": FaultSpec(
         "error", "The robot link is down: flow set to its safe value.",
         "The robot's session ended while the daemon was controlling flow.",

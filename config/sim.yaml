@@ -136,6 +136,12 @@ control:
   stale_slices: 8             # no usable slice for this many marks while laying: safe value
   stale_min_s: 1.0            # ... but never sooner than this
   slew_per_s: 50.0            # largest setpoint change per second (actuator units)
+  start_wait: true            # the robot waits at each bead's start for BEAD_GO ...
+  start_ready: 0.9            # ... sent when this share of the flow reaches the nozzle ...
+  start_max_wait_s: 0.5       # ... or this long after BEAD_START at the latest
+  start_go_lead_s: 0.01       # the robot's reaction to BEAD_GO
+  retract_s: 0.0              # after BEAD_END hold retract_level this long (0: off) ...
+  retract_level: 0.0          # ... a suck-back, within actuator.min..max
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
   own_area: true              # beside a neighbour: the bead's own section (after minus before), not the profiler's
   fill_correction: true       # a gap or crowding beside the bead before: the section changed there

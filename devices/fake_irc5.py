@@ -22,6 +22,7 @@ from cellctl.link.protocol import (
     FLAG_HELD,
     FLAG_JOB_ACTIVE,
     PROTOCOL_VERSION,
+    BeadGo,
     DaemonHeartbeat,
     Direction,
     Hello,
@@ -60,6 +61,9 @@ class FakeRobotConfig:
     reconnect_delay_s: float = 0.5
     controller: str = "FAKE-IRC5"
     seed: int = 0
+    # after each BEAD_START the program waits for BEAD_GO this long at most, standing on the
+    # bead's first point (CellctlBeadStart's GO_WAIT_S); 0: it does not wait
+    go_wait_s: float = 1.0
 
 
 @dataclass
@@ -70,6 +74,8 @@ class FakeReport:
     rejected: list[str] = field(default_factory=list)
     reconnect_ms: list[float] = field(default_factory=list)  # connect() called -> WELCOME read
     holds: int = 0
+    go_waits_s: list[float] = field(default_factory=list)  # BEAD_START to BEAD_GO, each bead
+    go_timeouts: int = 0  # beads started without BEAD_GO, after go_wait_s
     stamps: list[tuple[int, float, float]] = field(default_factory=list)  # (seq, robot t, pc sent)
     truth: list[tuple[float, float]] = field(default_factory=list)  # (robot t, pc stamped)
 
@@ -88,6 +94,10 @@ class FakeIRC5:
         self._resumed = asyncio.Event()
         self._clock_jump = 0.0
         self._t0 = 0.0
+        self._waited_s = 0.0  # PC seconds the program stood waiting for BEAD_GO, so far
+        # (bead id, PC time, program time) of the wait going on
+        self._wait: tuple[int, float, float] | None = None
+        self._waits: list[tuple[float, float]] = []  # (program time, PC s) of each wait over
         self.job_done = asyncio.Event()  # the job ran through (and its linger)
 
     # --- the robot's clock -------------------------------------------------------------------
@@ -96,13 +106,44 @@ class FakeIRC5:
         return (pc_t - self._t0) * (1.0 + self.cfg.skew_ppm * 1e-6) + self.cfg.clock_offset_s \
             + self._clock_jump
 
-    def program_time(self, pc_t: float) -> float:
-        """Where in the job the program is, in trajectory time."""
+    def job_time(self, pc_t: float) -> float:
+        """The job's clock, waits included (program_time stands still in them): the time the
+        cell's physics run on, a valve's lag and a hose's delay going on while the robot
+        waits."""
         return (pc_t - self._t0) * self.cfg.time_scale + float(self.traj.t[0])
 
+    def program_time(self, pc_t: float) -> float:
+        """Where in the job the program is, in trajectory time: it stands still while it waits
+        for BEAD_GO."""
+        waited = self._waited_s
+        if self._wait is not None:
+            waited += max(pc_t - self._wait[1], 0.0)
+        return (pc_t - self._t0 - waited) * self.cfg.time_scale + float(self.traj.t[0])
+
     def pc_time(self, program_t: float) -> float:
-        """When (PC clock) the program is at trajectory time `program_t`: program_time's inverse."""
-        return self._t0 + (program_t - float(self.traj.t[0])) / self.cfg.time_scale
+        """When (PC clock) the program is (or was) at trajectory time `program_t`: program_time's
+        inverse, counting the waits that ended before it got there."""
+        waited = sum(w for at, w in self._waits if at < program_t)
+        return self._t0 + waited + (program_t - float(self.traj.t[0])) / self.cfg.time_scale
+
+    def _wait_for_go(self, bead_id: int, pc_t: float, program_t: float) -> None:
+        """The program stands at `program_t` (the bead's start) from `pc_t` on."""
+        if self.cfg.go_wait_s > 0:
+            self._wait = (bead_id, pc_t, program_t)
+
+    def _go(self, pc_t: float, bead_id: int | None) -> None:
+        """BEAD_GO for `bead_id` (None: the wait timed out): the program moves on."""
+        if self._wait is None or (bead_id is not None and bead_id != self._wait[0]):
+            return
+        waited = max(pc_t - self._wait[1], 0.0)
+        self._waits.append((self._wait[2], waited))  # the event's own time: not counted
+        # for itself by pc_time (a float's rounding of program_time(pc) once was)
+        self._waited_s += waited
+        self._wait = None
+        if bead_id is None:
+            self.report.go_timeouts += 1
+        else:
+            self.report.go_waits_s.append(waited)
 
     # --- sessions ------------------------------------------------------------------------------
 
@@ -211,6 +252,8 @@ class _Session:
                     elif isinstance(msg, Resume):
                         self.robot._held = False
                         self.robot._resumed.set()
+                    elif isinstance(msg, BeadGo):
+                        self.robot._go(time.monotonic(), msg.bead_id)
         except (ConnectionError, OSError, ProtocolError, asyncio.CancelledError):
             self._lost = True
 
@@ -222,7 +265,8 @@ class _Session:
     def _event_message(self, ev: MotionEvent, t_s: int, t_us: int) -> Message:
         n = self.event_no
         self.event_no += 1
-        return self.robot.traj.event_message(ev, t_s, t_us, n)
+        return self.robot.traj.event_message(ev, t_s, t_us, n,
+                                             time_scale=self.robot.cfg.time_scale)
 
     async def stream(self, events: list[MotionEvent], faults: list[str]) -> bool:
         """Stream poses (and due events) until the job is done (True) or the link breaks."""
@@ -250,7 +294,11 @@ class _Session:
                     return False
             t_s, t_us, t_robot = self._stamp(pc_t)
             frames = []
-            while events and events[0].t <= prog:
+            wait = robot._wait
+            if wait is not None and pc_t - wait[1] >= cfg.go_wait_s:
+                robot._go(wait[1] + cfg.go_wait_s, None)  # no BEAD_GO: it goes anyway
+                prog = robot.program_time(pc_t)
+            while robot._wait is None and events and events[0].t <= prog:
                 ev = events[0]
                 if ev.kind == "bead_start" and robot._held:
                     break  # a hold is honoured at the next bead start
@@ -261,9 +309,13 @@ class _Session:
                 # task at the point, keeps the bead's arc length where it is either way.) An
                 # event due before the last tick was held back (a hold): stamped now.
                 ev_pc = robot.pc_time(ev.t)
-                ev_s, ev_us, _ = self._stamp(ev_pc if ev_pc > last_pc_t else pc_t)
+                at = ev_pc if ev_pc > last_pc_t else pc_t
+                ev_s, ev_us, _ = self._stamp(at)
                 frames.append(self._event_message(ev, ev_s, ev_us))
                 robot.report.events += 1
+                if ev.kind == "bead_start":  # it stands on the first point until BEAD_GO
+                    robot._wait_for_go(ev.bead.id, at, ev.t)  # type: ignore[union-attr]
+                    prog = robot.program_time(pc_t)
             last_pc_t = pc_t
             pos = traj.position_at(min(prog, t_end))
             frames.append(Pose(t_s, t_us, *map(float, pos), *map(float, traj.orientation[0])))

@@ -18,13 +18,14 @@ MODULE CellctlPrint
   !   CellctlJobStart "wall_v3" \Tool:=tNozzle \WObj:=wobjTable;
   !   CellctlLayerStart 1;
   !   MoveL pStart, v100, fine, tNozzle \WObj:=wobjTable;
-  !   CellctlBeadStart 1, 6, 2.5, 1, 40;   ! beadId, targetWidth mm, targetHeight mm, layer, flow
-  !   ... open the valve, MoveL along the bead ...
+  !   CellctlBeadStart 1, 6, 2.5, 1, 40 \Speed:=25;   ! id, width mm, height mm, layer, flow
+  !   ... MoveL along the bead (the daemon runs the valve) ...
   !   CellctlBeadEnd 1;
   !   CellctlJobEnd;
 
   LOCAL CONST bool WAIT_FOR_LINK := TRUE;   ! CellctlJobStart waits for the daemon's link ...
   LOCAL CONST num ASK_AFTER_S := 30;         ! ... and asks the operator after this many seconds
+  LOCAL CONST num GO_WAIT_S := 1;            ! CellctlBeadStart waits this long for BEAD_GO
 
   PROC CellctlJobStart(string jobName \tooldata Tool \wobjdata WObj)
     ! The pose stream switches to this tool and work object (tool0 / wobj0 when omitted).
@@ -57,16 +58,29 @@ MODULE CellctlPrint
   ENDPROC
 
   PROC CellctlBeadStart(num beadId, num targetWidth, num targetHeight, num layer, num nominalFlow
-      \switch NoSync)
-    ! Call with the robot on the bead's first point and the flow still off; start the flow after.
+      \num Speed \switch NoSync)
+    ! Call with the robot on the bead's first point. The daemon brings the flow up (it owns the
+    ! valve) and answers BEAD_GO once the material reaches the nozzle: this waits for it, so
+    ! the bead's first millimetres are not laid thin while the valve and the hose catch up.
+    ! Without an answer in GO_WAIT_S (or with the link down) the bead starts anyway.
+    ! Speed: the programmed TCP speed along the bead (v_tcp of its speeddata), the one
+    ! nominalFlow is meant for; omitted, the daemon uses its control.nominal_speed_mm_s.
     ! The event carries where the tool stands: the daemon starts the bead's arc length there,
     ! even when the link task's pose ticks are late (a busy controller).
     VAR robtarget here;
+    VAR num speed := 0;
+    VAR bool late := FALSE;
+    IF Present(Speed) speed := Speed;
     IF NOT Present(NoSync) WaitRob \InPos;
     CellctlHoldPoint;
     here := CRobT(\Tool:=ccTool \WObj:=ccWObj);
-    CC_PushBeadStart beadId, targetWidth, targetHeight, layer, nominalFlow, here.trans.x,
+    ccGoBead := -1;
+    CC_PushBeadStart beadId, targetWidth, targetHeight, layer, nominalFlow, speed, here.trans.x,
       here.trans.y, here.trans.z;
+    IF ccLinkUp THEN
+      WaitUntil ccGoBead = beadId \MaxTime:=GO_WAIT_S \TimeFlag:=late \PollRate:=0.01;
+      IF late TPWrite "cellctl: no BEAD_GO from the daemon; bead started anyway, id " \Num:=beadId;
+    ENDIF
   ENDPROC
 
   PROC CellctlBeadEnd(num beadId \switch NoSync)

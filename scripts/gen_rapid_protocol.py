@@ -157,6 +157,7 @@ def task_interface() -> list[str]:
         "  PERS num ccHoldCode := 0;",
         '  PERS string ccHoldText := "";',
         "  PERS bool ccLinkUp := FALSE;                      ! a session with the daemon is open",
+        "  PERS num ccGoBead := -1;                          ! the bead of the last BEAD_GO",
         "  ! Written by the print program, read by the link task:",
         "  PERS bool ccJobActive := FALSE;",
         "  PERS tooldata ccTool := [TRUE, [[0, 0, 0], [1, 0, 0, 0]],",

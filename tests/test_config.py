@@ -381,6 +381,12 @@ def test_override_breaking_a_cross_field_rule_is_blamed_on_the_override() -> Non
     assert [p.source for p in exc.problems] == ["--set profiler.fill.under_max"]
 
 
+def test_a_retract_outside_the_actuators_range_is_refused() -> None:
+    exc = error_text(SIM, ("control.retract_s=0.2", "control.retract_level=-1"))
+    assert "retract_level (-1) must lie within actuator.min..max (0..6)" in str(exc)
+    load_settings(SIM, ["control.retract_s=0.2", "control.retract_level=0"])  # within: fine
+
+
 # --- cellctl check-config ----------------------------------------------------------------
 
 

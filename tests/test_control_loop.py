@@ -144,3 +144,90 @@ async def test_every_write_is_bounded_by_the_driver_too() -> None:
     assert await valve.write(1e9) == cfg.max
     assert await valve.write(-5.0) == cfg.min
     assert await valve.write(float("nan")) == cfg.safe_value
+
+
+# --- a bead's start: the robot waits for BEAD_GO while the flow comes up (StartGate) --------
+
+
+def make_gated(speed: list, **gate):
+    """A loop whose robot waits after BEAD_START: `speed[0]` is what the poses say now."""
+    from cellctl.control.loop import StartGate
+
+    cfg = load_settings(None, []).actuator
+    valve, faults, clock, sent = FakeActuator(cfg), FaultLog(), Clock(), []
+    controller = FlowController(ControllerParams(cfg.min, cfg.max, cfg.safe_value,
+                                                 lag_s=0.15, dead_time_s=0.05))
+    loop = ControlLoop(controller, valve, faults, lambda: (speed[0], 0.0), clock=clock,
+                       go=lambda bead: sent.append((bead, clock.t)),
+                       start_gate=StartGate(**gate))
+    return loop, valve, faults, clock, sent
+
+
+async def test_the_flow_comes_up_with_the_tool_standing_and_go_goes_once_it_reaches_the_nozzle():
+    speed = [0.0]  # the robot stands on the bead's first point
+    loop, valve, faults, clock, sent = make_gated(speed)
+    await valve.connect()
+    loop.bead_start(8.0, 2.0, 20.0, bead_id=7)
+    q_bead = loop.controller.feedforward(20.0)  # 2.0: the flow the bead is laid with
+    await run_for(loop, clock, 0.04)
+    assert valve.setpoint > q_bead and not sent  # led (the lag) with the tool still at rest
+    while not sent and clock.t < 1.0:
+        await run_for(loop, clock, 0.01)
+    (bead, t_go), = sent
+    assert bead == 7 and 0.1 < t_go < 0.3  # the dead time and the valve's lag, spent standing
+    assert loop.controller.flow_at_nozzle(t_go + 0.01) >= 0.9 * q_bead
+    assert loop.counters.go_ready == 1 and not faults.counts
+    await run_for(loop, clock, 0.1)  # BEAD_GO is out, the poses do not show motion yet: the
+    assert valve.setpoint == pytest.approx(q_bead, rel=0.05)  # bead's flow is held
+    speed[0] = 20.0  # under way, and no slice: the staleness clock (1.0 s here) runs from
+    await run_for(loop, clock, t_go + 0.95 - clock.t)  # BEAD_GO, not from BEAD_START
+    assert clock.t > 1.0 and "CONTROL_STALE" not in faults.counts
+    await run_for(loop, clock, 0.1)
+    assert "CONTROL_STALE" in faults.counts and len(sent) == 1
+
+
+async def test_go_goes_at_the_latest_max_wait_s_with_a_fault_when_the_flow_cannot_come_up():
+    speed = [0.0]
+    loop, valve, faults, clock, sent = make_gated(speed, max_wait_s=0.3)
+    await valve.connect()
+    loop.controller.params = ControllerParams(0.0, 1.0, 0.0, lag_s=0.15,
+                                              dead_time_s=0.05)  # at most half the bead's flow
+    loop.bead_start(8.0, 2.0, 20.0, bead_id=3)
+    await run_for(loop, clock, 0.5)
+    assert [b for b, _ in sent] == [3] and sent[0][1] == pytest.approx(0.3, abs=0.011)
+    assert loop.counters.go_late == 1 and "CONTROL_START_LATE" in faults.counts
+
+
+async def test_a_loop_holding_the_safe_value_lets_the_robot_go_at_once():
+    speed = [0.0]
+    loop, valve, faults, clock, sent = make_gated(speed)
+    await valve.connect()
+    loop.link_lost()  # the safe value is held: no flow is coming
+    loop.bead_start(8.0, 2.0, 20.0, bead_id=4)
+    await run_for(loop, clock, 0.02)
+    assert [b for b, _ in sent] == [4] and loop.counters.go_safe == 1
+    assert valve.setpoint == 0.0
+
+
+async def test_a_retract_holds_its_level_after_the_bead_end_then_the_safe_value():
+    cfg = load_settings(None, ["actuator.min=-1.0"]).actuator  # a device that can suck back
+    valve, faults, clock = FakeActuator(cfg), FaultLog(), Clock()
+    controller = FlowController(ControllerParams(cfg.min, cfg.max, cfg.safe_value))
+    loop = ControlLoop(controller, valve, faults, lambda: (20.0, 0.0), clock=clock,
+                       retract=(-0.5, 0.2))
+    await valve.connect()
+    loop.bead_start(8.0, 2.0, 20.0)
+    await run_for(loop, clock, 0.5, slices_every=0.125)
+    loop.bead_end()
+    await run_for(loop, clock, 0.1)
+    assert valve.setpoint == -0.5
+    await run_for(loop, clock, 0.5)  # then back to the safe value (the model following
+    assert valve.setpoint == pytest.approx(cfg.safe_value, abs=0.01)  # pulls the valve there)
+    loop.bead_end()  # a retract is cut short by the next bead, and never outlasts a fault
+    loop.bead_start(8.0, 2.0, 20.0)
+    await run_for(loop, clock, 0.05)
+    assert valve.setpoint > 0.0
+    loop.bead_end()
+    loop.link_lost()
+    await run_for(loop, clock, 0.05)
+    assert valve.setpoint == 0.0

@@ -277,3 +277,55 @@ async def test_hostile_streams_never_stop_the_server(trajectory):
     fake = await _fake(link, trajectory)
     assert fake.report.sessions == 1 and link.metrics.poses > 0
     await link.close()
+
+
+async def test_a_link_that_runs_no_valve_answers_every_bead_start_at_once(trajectory):
+    """The robot waits after each BEAD_START for BEAD_GO: a link nobody gates (no control
+    loop) sends it as the event arrives, so the job is not held up."""
+    link, _ = await _link()
+    fake = await _fake(link, trajectory)
+    assert len(fake.report.go_waits_s) == 2 and fake.report.go_timeouts == 0
+    assert max(fake.report.go_waits_s) < 0.5  # a round trip, not the robot's 1 s timeout
+    await link.close()
+
+
+async def test_a_robot_that_gets_no_go_waits_standing_on_the_start_then_goes_anyway(trajectory):
+    """The daemon said it gates (its control loop answers) and never does: each bead waits
+    go_wait_s, the tool still on the bead's first point, then starts, and the events after
+    are stamped when they happened, the wait included."""
+    events, poses = [], []
+    link, _ = await _link(on_event=events.append, on_pose=poses.append)
+    link.gates_bead_starts = True
+    fake = await _fake(link, trajectory, time_scale=5.0, go_wait_s=0.3)
+    assert fake.report.go_timeouts == 2 and not fake.report.go_waits_s
+    starts = [e for e in events if e.NAME == "BEAD_START"]
+    for start in starts:
+        waiting = [p for p in poses if start.robot_time <= p.robot_t <= start.robot_time + 0.25]
+        assert len(waiting) > 10, "the pose stream goes on while the robot waits"
+        np.testing.assert_allclose([p.position for p in waiting],
+                                   [start.position_mm] * len(waiting), atol=1e-3)
+    ends = [e for e in events if e.NAME == "BEAD_END"]
+    planned = [fake.robot_time(fake.pc_time(ev.t)) for ev in trajectory.events
+               if ev.kind == "bead_end"]
+    np.testing.assert_allclose([e.robot_time for e in ends], planned, atol=2e-6)
+    await link.close()
+
+
+async def test_a_bead_start_sent_again_after_a_reconnect_is_answered_again() -> None:
+    """The robot's ring sends an event again when its send failed half-way; the daemon drops
+    the repeat by its number, but the robot waits for BEAD_GO again: it gets one."""
+    from cellctl.link.protocol import BeadGo, BeadStart
+
+    link, _ = await _link()
+    link.gates_bead_starts = True  # the first answer is the control loop's (none here)
+    reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+    start = BeadStart(1, 0, 5, 7, 6.0, 2.0, 0, 1.0, 25.0, 0.0, 0.0, 2.0)
+    frames = [Hello(PROTOCOL_VERSION, 0, "c", "r", "T_ROB1"), start, start]
+    writer.write(b"".join(encode(m, i) for i, m in enumerate(frames)))
+    decoder, got = FrameDecoder(accept=Direction.DAEMON_TO_ROBOT), []
+    while not any(isinstance(m, BeadGo) for m in got):
+        got += [f.message for f in decoder.feed(await asyncio.wait_for(reader.read(64), 2.0))]
+    assert [m for m in got if isinstance(m, BeadGo)] == [BeadGo(7)]
+    assert link.metrics.duplicates == 1
+    writer.close()
+    await link.close()

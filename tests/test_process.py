@@ -83,22 +83,37 @@ def test_the_flow_drift_scenario_lays_beads_far_off_target_open_loop() -> None:
     settings = load_settings(None, [])
     traj = scenario_trajectory("flow-drift")
     process = scenario_process(settings, "flow-drift", traj)
-    dt = 0.004
-    for t in np.arange(float(traj.t[0]), float(traj.t[-1]), dt):
-        b, _ = traj.bead_at(t)
-        process.step_along(traj, t, dt, 0.0 if b is None else traj.beads[b].nominal_flow)
+    _open_loop(process, traj)
     w, _ = laid_errors(traj, process.beads)
     assert len(process.beads) == 10
     drifted = float(np.sqrt(np.nanmean(w**2)))
     assert drifted >= 0.35
-    # and with no disturbance the same open loop lays far closer (the rest is each bead's
-    # start, laid narrow while the flow comes up): it is the drift
+    # and with no disturbance the same open loop lays far closer: it is the drift
     calm = scenario_process(settings, "nominal", traj)
-    for t in np.arange(float(traj.t[0]), float(traj.t[-1]), dt):
-        b, _ = traj.bead_at(t)
-        calm.step_along(traj, t, dt, 0.0 if b is None else traj.beads[b].nominal_flow)
+    _open_loop(calm, traj)
     w, _ = laid_errors(traj, calm.beads)
     assert float(np.sqrt(np.nanmean(w**2))) < drifted / 2
+
+
+def _open_loop(process, traj, dt: float = 0.004, wait_s: float = 0.2) -> None:
+    """Each bead at its nominal flow, the robot waiting `wait_s` on its first point while the
+    flow comes up (as for BEAD_GO): the valve and the hose on the job's clock, the tool on
+    the program's."""
+    starts = sorted(float(traj.bead_samples(i)[0][0]) for i in range(len(traj.beads)))
+    clock, program, waited = float(traj.t[0]), float(traj.t[0]), 0.0
+    while program < float(traj.t[-1]):
+        if starts and program >= starts[0] and waited < wait_s:
+            program, waited = starts[0], waited + dt  # standing on the start, the flow on
+            b = traj.bead_at(program + 1e-6)[0]
+        else:
+            if starts and waited >= wait_s and program >= starts[0]:
+                starts.pop(0)
+                waited = 0.0
+            program += dt
+            b = traj.bead_at(program)[0]
+        clock += dt
+        process.step_along(traj, program, dt, 0.0 if b is None else traj.beads[b].nominal_flow,
+                           clock_t=clock)
 
 
 def test_the_ends_are_scored_beside_the_windowed_width() -> None:
@@ -111,11 +126,13 @@ def test_the_ends_are_scored_beside_the_windowed_width() -> None:
     beads = {}
     for bead in traj.beads:
         s = np.round(np.arange(0.0, 50.0 + 1e-9, 0.1), 6)
-        width = np.where(s < 6.0, 3.0, np.where(s > 44.0, 6.5, 6.0))  # narrow start, wide end
+        width = np.where(s < 3.0, 3.0, np.where(s > 47.0, 6.5, 6.0))  # narrow start, wide end
         beads[bead.id] = BeadRecord(s=list(s), t=list(s), area=list(width), width=list(width),
                                     height=[2.0] * len(s), setpoint=[1.0] * len(s))
     start, end = end_errors(traj, beads)
-    # 0.5 mm samples over [0, 6] and [44, 50]: 12 of 13 off by 3.0 (start) and 0.5 (end)
-    assert start == pytest.approx(3.0 * 12 / 13) and end == pytest.approx(0.5 * 12 / 13)
+    # 0.5 mm samples over [0, 6] and [44, 50]: 6 of 13 off by 3.0 (start) and 0.5 (end)
+    assert start == pytest.approx(3.0 * 6 / 13) and end == pytest.approx(0.5 * 6 / 13)
     w, _ = laid_errors(traj, beads)
-    assert np.nanmax(np.abs(w)) < 1e-9  # the window, a bead width in, sees none of it
+    assert np.nanmax(np.abs(w)) < 1e-9  # the window, half a bead width in, sees none of it
+    beads[traj.beads[0].id].width[35] = 7.0  # at s = 3.5 mm: inside the window
+    assert np.nanmax(np.abs(laid_errors(traj, beads)[0])) > 0.5

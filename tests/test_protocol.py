@@ -87,10 +87,10 @@ def samples() -> list[Message]:
         Pose(12, 345678, 512.5, -120.25, 35.0, 0.0, 0.0, 1.0, 0.0),
         RobotHeartbeat(12, 400000, 41, link.FLAG_HELD | link.FLAG_JOB_ACTIVE),
         JobStart(12, 500000, 0, "wall_v3"), link.JobEnd(99, 1, 17), link.LayerStart(13, 0, 1, 2),
-        BeadStart(13, 250000, 2, 7, 6.5, 2.25, 2, 40.0, 120.5, -30.0, 2.25),
+        BeadStart(13, 250000, 2, 7, 6.5, 2.25, 2, 40.0, 25.0, 120.5, -30.0, 2.25),
         link.BeadEnd(14, 999999, 3, 7, 180.5, -30.0, 2.25),
         Welcome(PROTOCOL_VERSION, 1000), Reject(1, "protocol 2 not supported; daemon speaks 1"),
-        DaemonHeartbeat(41), Hold(301, "camera lost: check the USB cable"), Resume(),
+        DaemonHeartbeat(41), Hold(301, "camera lost: check the USB cable"), Resume(), link.BeadGo(7),
         FaultText(205, 1, "bead 7 under-filled"),
     ]
     for cls in MESSAGES.values():
@@ -131,7 +131,7 @@ def test_random_messages_round_trip(cls: type[Message], data: st.DataObject) -> 
 
 
 def test_frame_header_layout() -> None:
-    frame = encode(BeadStart(1, 2, 3, 4, 5.0, 6.0, 7, 8.0, 0.0, 0.0, 0.0), 0x01020304)
+    frame = encode(BeadStart(1, 2, 3, 4, 5.0, 6.0, 7, 8.0, 0.0, 0.0, 0.0, 0.0), 0x01020304)
     length, type_id, reserved, seq = struct.unpack_from("<HBBI", frame)
     assert (length, type_id, reserved, seq) == (len(frame), 0x13, 0, 0x01020304)
     assert frame[:8] == bytes([len(frame), 0, 0x13, 0, 4, 3, 2, 1])
@@ -141,9 +141,9 @@ def test_sizes_fit_rapid_and_are_as_documented() -> None:
     sizes = {c.NAME: frame_size_range(c) for c in MESSAGES.values()}
     assert sizes == {
         "HELLO": (14, 254), "POSE": (44, 44), "ROBOT_HEARTBEAT": (21, 21), "JOB_START": (21, 101),
-        "JOB_END": (20, 20), "LAYER_START": (24, 24), "BEAD_START": (52, 52), "BEAD_END": (36, 36),
+        "JOB_END": (20, 20), "LAYER_START": (24, 24), "BEAD_START": (56, 56), "BEAD_END": (36, 36),
         "WELCOME": (12, 12), "REJECT": (10, 90), "DAEMON_HEARTBEAT": (12, 12), "HOLD": (11, 91),
-        "RESUME": (8, 8), "FAULT_TEXT": (12, 92)}
+        "RESUME": (8, 8), "BEAD_GO": (12, 12), "FAULT_TEXT": (12, 92)}
     assert all(hi <= MAX_FRAME for _, hi in sizes.values())
     assert all((c.TYPE >= 0x80) == (c.DIRECTION is Direction.DAEMON_TO_ROBOT) for c in MESSAGES.values())
 
@@ -298,7 +298,7 @@ def test_constructing_an_invalid_message_fails_the_same_way() -> None:
     with pytest.raises(ProtocolError, match="not an integer"):
         link.BeadEnd(0, 0, 0, True, 0.0, 0.0, 0.0)
     with pytest.raises(ProtocolError, match="BEAD_START.target_width = 0.0; allowed: finite, 0.01..1000 mm"):
-        BeadStart(0, 0, 0, 1, 0.0, 1.0, 0, 1.0, 0.0, 0.0, 0.0)
+        BeadStart(0, 0, 0, 1, 0.0, 1.0, 0, 1.0, 0.0, 0.0, 0.0, 0.0)
     with pytest.raises(ProtocolError, match="bad_version"):
         Welcome(PROTOCOL_VERSION + 1, 1000)
     with pytest.raises(ProtocolError, match="bad_seq"):

@@ -832,7 +832,7 @@ def test_events_pushed_in_the_motion_task_arrive_as_python_messages(cls: type[Me
 
 def test_a_bad_event_argument_is_dropped_with_a_message_and_leaves_a_gap(rapid: Rapid) -> None:
     rapid.set("ccEvCount", 5)
-    rapid.call("CC_PushBeadStart", 3, 0.0, 2.0, 1, 10.0, 0.0, 0.0, 0.0)  # width 0: not a bead
+    rapid.call("CC_PushBeadStart", 3, 0.0, 2.0, 1, 10.0, 0.0, 0.0, 0.0, 0.0)  # width 0: no bead
     rapid.call("CC_PushBeadEnd", 2.5, 0.0, 0.0, 0.0)  # ids are integers
     assert rapid.get("ccEvWr") == 0 and rapid.get("ccEvCount") == 7
     assert any("BEAD_START.target_width" in line for line in rapid.output)

@@ -13,6 +13,8 @@ Expectation keys (all optional):
 - `width_rms_max_mm`, `width_rms_min_mm`, `height_rms_max_mm`: the beads as the process laid
   them, against the job's targets; `width_rms_settled_max_mm`: the same leaving out the
   second after each edge of a disturbance (a clog's onset and clearing);
+- `width_start_max_mm` / `width_end_max_mm`: mean |laid width - target| over each bead's first
+  / last bead width (issue 14: the flow's start and stop);
 - `faults`: {code: at least this many}; `faults_absent`: codes that must not be raised;
 - `corrections`: causes the store's corrections table must hold; `corrections_absent`;
 - `safe_while_laying_min_s` / `_max_s`: how long the valve (the device, not the daemon's
@@ -40,7 +42,8 @@ pytestmark = pytest.mark.xdist_group("cell")
 TOP = {"scenario", "set", "open_loop", "busy_cpus", "expect"}
 FILES = sorted((Path(__file__).parent / "scenarios").glob("*.yaml"))
 KNOWN = {"marks", "min_slices", "min_gap_marks", "width_rms_max_mm", "width_rms_min_mm",
-         "height_rms_max_mm", "width_rms_settled_max_mm", "faults", "faults_absent",
+         "height_rms_max_mm", "width_rms_settled_max_mm", "width_start_max_mm",
+         "width_end_max_mm", "faults", "faults_absent",
          "corrections", "corrections_absent",
          "safe_while_laying_min_s", "safe_while_laying_max_s", "fill_under_beads_min"}
 
@@ -101,6 +104,10 @@ def _check(expect: dict, r: CellResult, db: Path) -> None:
         assert r.width_rms_error_mm >= expect["width_rms_min_mm"], summary
     if "width_rms_settled_max_mm" in expect:
         assert r.width_rms_settled_mm <= expect["width_rms_settled_max_mm"], summary
+    if "width_start_max_mm" in expect:
+        assert r.width_start_error_mm <= expect["width_start_max_mm"], summary
+    if "width_end_max_mm" in expect:
+        assert r.width_end_error_mm <= expect["width_end_max_mm"], summary
     if "height_rms_max_mm" in expect:
         assert r.height_rms_error_mm <= expect["height_rms_max_mm"], summary
     for code, n in expect.get("faults", {}).items():

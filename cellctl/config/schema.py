@@ -324,6 +324,22 @@ class ControlSection(_Section):
     slew_per_s: float = Field(50.0, gt=0.0, description="the largest setpoint change per "
                               "second, in the actuator's unit: what the valve is asked to "
                               "follow")
+    start_wait: bool = Field(True, description="hold the robot at each bead's start "
+                             "(it waits for BEAD_GO after BEAD_START) until the valve model "
+                             "says the flow is up at the nozzle; false: BEAD_GO at once")
+    start_ready: float = Field(0.9, ge=0.1, le=1.0, description="the share of the bead's "
+                               "flow at the nozzle (valve model) at which BEAD_GO goes")
+    start_max_wait_s: float = Field(0.5, gt=0.0, le=0.9, description="BEAD_GO goes this long "
+                                    "after BEAD_START at the latest (CONTROL_START_LATE); "
+                                    "below the robot's own 1 s (GO_WAIT_S)")
+    start_go_lead_s: float = Field(0.01, ge=0.0, le=0.1, description="the robot's reaction "
+                                   "to BEAD_GO (a link cycle, its WaitUntil poll): the flow "
+                                   "is judged this far ahead")
+    retract_s: float = Field(0.0, ge=0.0, le=5.0, description="after each BEAD_END, hold "
+                             "control.retract_level this long, then the safe value: a "
+                             "suck-back for devices that have one (0: off)")
+    retract_level: float = Field(0.0, description="the setpoint of the retract, in the "
+                                 "actuator's unit, within actuator.min..max")
     layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
                                  "spot in layer n raises the flow over it in layer n+1")
     own_area: bool = Field(True, description="beside a neighbour, learn from the bead's own "
@@ -373,6 +389,10 @@ class Settings(_Section):
         if not a.min <= a.safe_value <= a.max:
             raise KeyedError(("actuator", "safe_value"), f"safe_value ({a.safe_value:g}) must "
                              f"lie within min..max ({a.min:g}..{a.max:g})")
+        r = self.control.retract_level
+        if self.control.retract_s > 0 and not a.min <= r <= a.max:
+            raise KeyedError(("control", "retract_level"), f"retract_level ({r:g}) must lie "
+                             f"within actuator.min..max ({a.min:g}..{a.max:g})")
         if a.counts_per_unit == 0:
             raise KeyedError(("actuator", "counts_per_unit"), "counts_per_unit must not be 0")
         if a.driver in ("modbus-tcp", "modbus-rtu"):

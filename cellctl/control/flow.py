@@ -128,8 +128,7 @@ class FlowController:
         self._last_t = t
         self._advance_model(t, dt)  # the valve under the previous command, up to now
         if laying and speed_mm_s > 0:
-            v_ahead = max(speed_mm_s + accel_mm_s2 * p.dead_time_s, 0.0)
-            q_ff = self.area_scale * self.target_area_mm2 * v_ahead / self.gain
+            q_ff = self.feedforward(max(speed_mm_s + accel_mm_s2 * p.dead_time_s, 0.0))
         else:
             q_ff = 0.0 if laying else p.u_safe
         # model following: drive the lagged flow to q_ff with time constant lag / advance
@@ -141,6 +140,10 @@ class FlowController:
             u = min(max(u, self._u - step), self._u + step)
         self._u = u
         return u
+
+    def feedforward(self, speed_mm_s: float) -> float:
+        """The flow that lays the target section at this tool speed, by the gain learnt."""
+        return self.area_scale * self.target_area_mm2 * speed_mm_s / self.gain
 
     def _advance_model(self, t: float, dt: float) -> None:
         """The model's flow: first-order lag on the command held since the last tick, then
@@ -209,6 +212,12 @@ class FlowController:
                        f"log-gain error {error:+.3f}, rate {self.log_rate:+.3f}/s")
         self.corrections.append(c)
         return c
+
+    def hold(self, u: float) -> float:
+        """A setpoint the loop commands over the controller (a retract), within the bounds:
+        the valve model follows what the valve really got."""
+        self._u = min(max(u, self.params.u_min), self.params.u_max)
+        return self._u
 
     def safe(self, t: float, cause: str) -> float:
         """The safe setpoint (a fault, a stale measurement, a stop), recorded with its cause."""

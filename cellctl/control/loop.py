@@ -57,6 +57,30 @@ class PoseSpeed:
         return v, a
 
 
+@dataclass(frozen=True)
+class StartGate:
+    """How a bead's start is led (docs/control.md, the start). The robot waits after
+    BEAD_START for BEAD_GO; meanwhile the flow is commanded for the bead's speed, as if the
+    tool were under way, and BEAD_GO goes once the valve model says `ready` of that flow
+    reaches the nozzle `go_lead_s` from now (the robot's reaction: a link cycle, its poll),
+    or `max_wait_s` after BEAD_START at the latest. The dead time and the valve's lag are
+    then spent with the tool at the start point, not along the bead's first millimetres."""
+
+    ready: float = 0.9
+    max_wait_s: float = 0.5
+    go_lead_s: float = 0.01
+    hold_s: float = 0.3  # after BEAD_GO the flow stays at the bead's speed until the tool
+    # reaches 90 % of it, or this long: the poses show the tool's speed a dead time late
+
+
+@dataclass
+class _Start:
+    bead_id: int
+    speed_mm_s: float
+    t0: float
+    go_t: float | None = None
+
+
 @dataclass
 class LoopCounters:
     ticks: int = 0
@@ -64,6 +88,9 @@ class LoopCounters:
     write_errors: int = 0
     safe_writes: int = 0
     slices_used: int = 0
+    go_ready: int = 0  # BEAD_GO sent: the flow was up
+    go_late: int = 0  # BEAD_GO sent at max_wait_s, the flow not up (a slew limit, a weak valve)
+    go_safe: int = 0  # BEAD_GO sent at once: the loop holds the safe value
 
 
 class ControlLoop:
@@ -73,7 +100,10 @@ class ControlLoop:
                  write_timeout_s: float = 0.5, clock: Callable[[], float] = time.monotonic,
                  link_up: Callable[[], bool] | None = None,
                  area_scale: Callable[[], float] | None = None,
-                 after_step: Callable[[float, bool], None] | None = None) -> None:
+                 after_step: Callable[[float, bool], None] | None = None,
+                 go: Callable[[int], None] | None = None,
+                 start_gate: StartGate = StartGate(),
+                 retract: tuple[float, float] = (0.0, 0.0)) -> None:
         self.controller = controller
         self.actuator = actuator
         self.faults = faults
@@ -90,6 +120,14 @@ class ControlLoop:
         # after each step: (time the step ended, whether it wrote). The daemon stamps the
         # slices the step acted on with their latency to the actuator, and feeds the watchdog.
         self.after_step = after_step
+        # BEAD_GO to the robot, waiting at a bead's start (None: nobody waits; the link
+        # answers at once)
+        self.go = go
+        self.start_gate = start_gate
+        self._start: _Start | None = None
+        # (level, seconds) after each BEAD_END before the safe value: a suck-back
+        self.retract_level, self.retract_s = retract
+        self._retract_until: float | None = None
         self._stepping = asyncio.Lock()  # a step now (after a slice) and the tick never overlap
         self.counters = LoopCounters()
         self.laying = False
@@ -102,16 +140,24 @@ class ControlLoop:
 
     # --- inputs -----------------------------------------------------------------------------
 
-    def bead_start(self, target_area_mm2: float, nominal_flow: float, speed_mm_s: float) -> None:
+    def bead_start(self, target_area_mm2: float, nominal_flow: float, speed_mm_s: float,
+                   bead_id: int | None = None) -> None:
+        """BEAD_START; with `bead_id` and a `go`, the robot waits for BEAD_GO (StartGate)."""
         self.controller.start_bead(target_area_mm2, nominal_flow, speed_mm_s)
         self.laying = True
         self._bead_start_t = self.clock()
+        self._start = (_Start(bead_id, speed_mm_s, self._bead_start_t)
+                       if self.go is not None and bead_id is not None and speed_mm_s > 0
+                       else None)
         self._last_slice_t = None
         if self.safe_reason == "stale":  # a new bead gets its chance to be seen
             self.safe_reason = None
 
     def bead_end(self) -> None:
         self.laying = False
+        self._start = None
+        if self.retract_s > 0:
+            self._retract_until = self.clock() + self.retract_s
 
     def seen(self) -> None:
         """A bead was measured (whether or not the slice can teach the controller): the
@@ -178,15 +224,74 @@ class ControlLoop:
         self._check_stale(now, sample)
         if self.safe_reason is not None:
             u = self.actuator.info.safe_value
+            self._release_start(now)  # no flow is coming: the robot need not wait
         else:
             v, a = sample if sample is not None else (0.0, 0.0)
             if self.area_scale_fn is not None:
                 self.controller.area_scale = self.area_scale_fn()
-            u = self.controller.tick(now, v, a, laying=self.laying and sample is not None)
+            starting = self._starting(now, v)
+            if starting:  # the tool stands (or starts): command the bead's flow already
+                v, a = max(v, self._start.speed_mm_s), 0.0  # type: ignore[union-attr]
+            u = self.controller.tick(now, v, a,
+                                     laying=self.laying and (sample is not None or starting))
+            if starting:
+                self._gate(now)
+            elif self._retracting(now):
+                u = self.controller.hold(self.retract_level)
         if (self._written is None or abs(u - self._written) >= self.actuator.info.resolution
                 or now - self._written_t >= self.refresh_s):
             return await self._write(u, now)
         return False
+
+    def _retracting(self, now: float) -> bool:
+        """Within retract_s after a BEAD_END, no bead started since: the suck-back level."""
+        if self._retract_until is None or self.laying or now >= self._retract_until:
+            self._retract_until = None
+            return False
+        return True
+
+    # --- a bead's start (StartGate) ---------------------------------------------------------
+
+    def _starting(self, now: float, v: float) -> bool:
+        """In a bead's start phase: the robot waits for BEAD_GO, or has just been sent it and
+        is not up to speed in the poses yet."""
+        st = self._start
+        if st is None or not self.laying:
+            return False
+        if st.go_t is not None and (v >= 0.9 * st.speed_mm_s
+                                    or now - st.go_t >= self.start_gate.hold_s):
+            self._start = None  # under way: the poses lead the flow from here
+            return False
+        return True
+
+    def _gate(self, now: float) -> None:
+        """BEAD_GO once the modelled flow at the nozzle is up, or at the latest max_wait_s."""
+        st, gate = self._start, self.start_gate
+        if st is None or st.go_t is not None:
+            return
+        q = self.controller.flow_at_nozzle(now + gate.go_lead_s)
+        if q is not None and q >= gate.ready * self.controller.feedforward(st.speed_mm_s):
+            self.counters.go_ready += 1
+            self._send_go(st, now)
+        elif now - st.t0 >= gate.max_wait_s:
+            self.counters.go_late += 1
+            self.faults.raise_fault("CONTROL_START_LATE", f"bead {st.bead_id}: the flow was not "
+                                    f"up at the nozzle {gate.max_wait_s:g} s after BEAD_START",
+                                    "BEAD_GO sent; the bead's start may be laid thin")
+            self._send_go(st, now)
+
+    def _release_start(self, now: float) -> None:
+        st = self._start
+        if st is not None and st.go_t is None:
+            self.counters.go_safe += 1
+            self._send_go(st, now)
+
+    def _send_go(self, st: _Start, now: float) -> None:
+        st.go_t = now
+        if self._last_slice_t is None:  # the staleness clock runs from when the tool goes
+            self._bead_start_t = now
+        if self.go is not None:
+            self.go(st.bead_id)
 
     def _check_stale(self, now: float, sample: tuple[float, float] | None) -> None:
         if not self.laying or self.safe_reason is not None:

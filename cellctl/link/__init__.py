@@ -14,8 +14,9 @@ asyncio server and the fake IRC5 build on the API below (re-exported here) and d
 
 Messages are frozen dataclasses, one per type (robot->daemon: Hello, Pose, RobotHeartbeat, JobStart,
 JobEnd, LayerStart, BeadStart, BeadEnd; daemon->robot: Welcome, Reject, DaemonHeartbeat, Hold, Resume,
-FaultText). Constructing one validates every field (bounds, finite floats, text <= 80 ISO-8859-1 bytes)
-and rounds floats to float32, so `decode(encode(m, s)) == (s, m)` for every message that exists.
+BeadGo, FaultText). Constructing one validates every field (bounds, finite floats, text <= 80
+ISO-8859-1 bytes) and rounds floats to float32, so `decode(encode(m, s)) == (s, m)` for every message
+that exists.
 
 - `encode(msg, seq) -> bytes`: the whole frame; `seq` is the sender's u32 counter for this direction
   (starts at 0 with HELLO / WELCOME, +1 per frame, wraps; `next_seq`).
@@ -53,6 +54,7 @@ from cellctl.link.protocol import (
     MESSAGES,
     PROTOCOL_VERSION,
     BeadEnd,
+    BeadGo,
     BeadStart,
     DaemonHeartbeat,
     Direction,
@@ -79,8 +81,8 @@ from cellctl.link.protocol import (
 __all__ = [
     "DEFAULT_HEARTBEAT_MS", "DEFAULT_PORT", "ERROR_CODES", "EVENT_WRAP", "FLAG_HELD", "FLAG_JOB_ACTIVE",
     "HEADER_SIZE", "MAX_FRAME", "MAX_TEXT", "MESSAGES", "PROTOCOL_VERSION",
-    "BeadEnd", "BeadStart", "DaemonHeartbeat", "Direction", "FaultText", "Frame", "FrameDecoder", "Hello",
-    "Hold", "JobEnd", "JobStart", "LayerStart", "Message", "Pose", "ProtocolError", "Reject", "RejectCode",
-    "Resume", "RobotHeartbeat", "Severity", "Welcome",
+    "BeadEnd", "BeadGo", "BeadStart", "DaemonHeartbeat", "Direction", "FaultText", "Frame", "FrameDecoder",
+    "Hello", "Hold", "JobEnd", "JobStart", "LayerStart", "Message", "Pose", "ProtocolError", "Reject",
+    "RejectCode", "Resume", "RobotHeartbeat", "Severity", "Welcome",
     "clip_text", "decode", "encode", "next_seq", "seq_distance",
 ]

@@ -174,9 +174,10 @@ class Trajectory:
         return float(sum(p.length_mm for p in self.profiles))
 
     def event_message(self, ev: MotionEvent, t_s: int, t_us: int, number: int,
-                      job_name: str = "fake-job") -> Message:
+                      job_name: str = "fake-job", time_scale: float = 1.0) -> Message:
         """The link message the print program sends for `ev`, stamped (t_s, t_us): a bead's
-        start and end carry where the tool stands then, as CRobT reads it in the motion task."""
+        start and end carry where the tool stands then, as CRobT reads it in the motion task,
+        and its start the speed programmed (times `time_scale`, a job run faster)."""
         if ev.kind == "job_start":
             return JobStart(t_s, t_us, number, job_name)
         if ev.kind == "job_end":
@@ -188,7 +189,7 @@ class Trajectory:
         x, y, z = map(float, self.position_at(ev.t))
         if ev.kind == "bead_start":
             return BeadStart(t_s, t_us, number, bead.id, bead.width_mm, bead.height_mm,
-                             bead.layer, bead.nominal_flow, x, y, z)
+                             bead.layer, bead.nominal_flow, bead.speed_mm_s * time_scale, x, y, z)
         return BeadEnd(t_s, t_us, number, bead.id, x, y, z)
 
     def position_at(self, t: float) -> np.ndarray:

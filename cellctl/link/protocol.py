@@ -40,6 +40,8 @@ QUAT_NORM_TOL = 1e-3
 BEAD_SIZE_MM = (0.01, 1000.0)
 """Target width and height of a bead."""
 FLOW_MAX = 1e6
+SPEED_MAX_MM_S = 10_000.0
+"""A programmed tool speed (RAPID speeddata v_tcp): 10 m/s is beyond any robot's TCP."""
 HEARTBEAT_MS = (100, 10_000)
 """Heartbeat period the daemon may ask for in WELCOME; silence for 3 periods ends the session."""
 DEFAULT_HEARTBEAT_MS = 1000
@@ -436,6 +438,8 @@ class BeadStart(_Timed, _Placed, Message):
     layer: int = _u32("layer number", hi=RAPID_INT_MAX)
     nominal_flow: float = _f32("feed-forward flow set-point, in the unit of the cell's flow actuator", 0.0,
                                FLOW_MAX)
+    speed: float = _f32("programmed tool speed along the bead, the one nominal_flow is meant for (0: not "
+                        "given, the daemon uses control.nominal_speed_mm_s)", 0.0, SPEED_MAX_MM_S, "mm/s")
     x: float = _f32("TCP x where the bead starts (CRobT in the motion task)", -POSITION_LIMIT_MM,
                     POSITION_LIMIT_MM, "mm")
     y: float = _f32("TCP y where the bead starts", -POSITION_LIMIT_MM, POSITION_LIMIT_MM, "mm")
@@ -491,6 +495,13 @@ class Hold(Message):
 @_message(0x91, "RESUME", D2R)
 class Resume(Message):
     """The hold is released."""
+
+
+@_message(0x93, "BEAD_GO", D2R)
+class BeadGo(Message):
+    """The flow for this bead is up at the nozzle: the print program, waiting after BEAD_START, moves."""
+
+    bead_id: int = _u32("the bead whose BEAD_START this answers", hi=RAPID_INT_MAX)
 
 
 @_message(0x92, "FAULT_TEXT", D2R)

@@ -30,6 +30,8 @@ from cellctl.link.pose_buffer import PoseBuffer, PoseSample
 from cellctl.link.protocol import (
     EVENT_WRAP,
     PROTOCOL_VERSION,
+    BeadGo,
+    BeadStart,
     DaemonHeartbeat,
     Direction,
     FaultText,
@@ -130,6 +132,10 @@ class RobotLink:
         self._server: asyncio.Server | None = None
         self._session: _Session | None = None
         self._sessions_ever = 0
+        # The robot waits after each BEAD_START for BEAD_GO. False: the link answers at once
+        # (nobody here runs the flow); True: whoever does (the daemon's control loop, once
+        # the flow is up) calls bead_go
+        self.gates_bead_starts = False
 
     # --- lifecycle ------------------------------------------------------------------------------
 
@@ -170,6 +176,14 @@ class RobotLink:
 
     async def fault_text(self, fault_code: int, severity: int, text: str) -> bool:
         return await self._send(FaultText(fault_code, severity, clip_text(text)))
+
+    def bead_go(self, bead_id: int) -> bool:
+        """BEAD_GO now, from synchronous code (the control loop's step): written to the
+        socket at once, a 12-byte frame. False when no robot is connected."""
+        if not self.connected:
+            return False
+        assert self._session is not None
+        return self._session.send_now(BeadGo(bead_id))
 
     async def _send(self, msg: Message) -> bool:
         """False when no robot is connected (the caller decides what that means)."""
@@ -241,15 +255,24 @@ class _Session:
         self._clock_batch: list[tuple[float, float]] = []
 
     async def send(self, msg: Message) -> bool:
-        if self._closed:
+        if not self.send_now(msg):
             return False
         try:
-            self.writer.write(encode(msg, self.tx_seq))
-            self.tx_seq = next_seq(self.tx_seq)
             await self.writer.drain()
             return True
         except (ConnectionError, OSError):
             return False
+
+    def send_now(self, msg: Message) -> bool:
+        """Into the transport's buffer (it goes out at once unless the socket is full)."""
+        if self._closed:
+            return False
+        try:
+            self.writer.write(encode(msg, self.tx_seq))
+        except (ConnectionError, OSError, RuntimeError):  # RuntimeError: a closed transport
+            return False
+        self.tx_seq = next_seq(self.tx_seq)
+        return True
 
     async def close(self) -> None:
         if self._closed:
@@ -450,6 +473,9 @@ class _Session:
             gap = seq_distance(self.event_seq, number, EVENT_WRAP)
             if gap < 0:
                 m.duplicates += 1
+                if isinstance(msg, BeadStart):  # sent again after a reconnect (>= 0.5 s of
+                    # back-off: the flow is up): the robot still waits, its BEAD_GO was lost
+                    self.send_now(BeadGo(msg.bead_id))
                 return
         self.event_seq = (number + 1) % EVENT_WRAP
         m.events += 1
@@ -457,6 +483,8 @@ class _Session:
                                                    ("bead_id", "layer", "name") if hasattr(msg, k)})
         if link.on_event is not None:
             link.on_event(msg)
+        if isinstance(msg, BeadStart) and not link.gates_bead_starts:
+            self.send_now(BeadGo(msg.bead_id))
 
     async def _beat(self) -> None:
         period = self.link.cfg.heartbeat_s

@@ -29,14 +29,14 @@ from typing import Any
 from cellctl.capture.service import CaptureService
 from cellctl.config.schema import Settings
 from cellctl.control.flow import FlowController
-from cellctl.control.loop import ControlLoop, PoseSpeed
+from cellctl.control.loop import ControlLoop, PoseSpeed, StartGate
 from cellctl.control.slices import controller_params
 from cellctl.faults import FaultLog, store_listener
 from cellctl.link.codec import Frame
 from cellctl.link.protocol import Message
 from cellctl.link.server import RobotLink, pose_state
 from cellctl.log import get_logger
-from cellctl.service.feedback import BeadSpeed, Feedback
+from cellctl.service.feedback import Feedback
 from cellctl.service.notify import SystemdNotifier
 from cellctl.store import RunStore
 from devices.actuator import ActuatorError, FlowActuator
@@ -63,7 +63,7 @@ class CellDaemon:
     def __init__(self, settings: Settings, *, camera: DepthCamera | None,
                  actuator: FlowActuator | None, store: RunStore | None,
                  faults: FaultLog | None = None, notifier: SystemdNotifier | None = None,
-                 bead_speed: BeadSpeed | None = None, robot_port: int | None = None,
+                 robot_port: int | None = None,
                  control_socket: str | Path | None = None, keep_results: bool = False,
                  on_frame: Callable[[float, Frame], None] | None = None) -> None:
         self.settings = settings
@@ -73,7 +73,7 @@ class CellDaemon:
         self.actuator = actuator
         self.control_socket_path = control_socket
         self.clock, self.buffer = pose_state(settings.robot)
-        self.feedback = Feedback(settings, self.clock, self.buffer, store, bead_speed=bead_speed)
+        self.feedback = Feedback(settings, self.clock, self.buffer, store)
         robot_cfg = settings.robot if robot_port is None else settings.robot.model_copy(
             update={"listen_port": robot_port})
         self.capture: CaptureService | None = None
@@ -111,7 +111,12 @@ class CellDaemon:
                            self.faults, speed, rate_hz=c.rate_hz,
                            spacing_mm=self.settings.capture.spacing_mm,
                            stale_slices=c.stale_slices, min_stale_s=c.stale_min_s,
-                           link_up=lambda: self.link.connected)
+                           link_up=lambda: self.link.connected,
+                           go=self.link.bead_go if c.start_wait else None,
+                           start_gate=StartGate(c.start_ready, c.start_max_wait_s,
+                                                c.start_go_lead_s),
+                           retract=(c.retract_level, c.retract_s))
+        self.link.gates_bead_starts = c.start_wait  # the loop answers BEAD_GO
         self.feedback.attach(loop)
         step_done = loop.after_step
 

@@ -39,7 +39,6 @@ from cellctl.store import RunStore
 
 LATENCY_WINDOW = 2048  # the last slices' latencies kept for the status and the summary
 
-BeadSpeed = Callable[[BeadStart], float]
 
 
 class Feedback:
@@ -47,15 +46,13 @@ class Feedback:
     and `after_step` into the control loop (the daemon does all three)."""
 
     def __init__(self, settings: Settings, clock: ClockEstimator, buffer: PoseBuffer,
-                 store: RunStore | None, *, bead_speed: BeadSpeed | None = None,
-                 now: Callable[[], float] = time.monotonic) -> None:
+                 store: RunStore | None, *, now: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.clock = clock
         self.buffer = buffer
         self.store = store
         self.now = now
         self.closed_loop = settings.control.enabled
-        self.bead_speed = bead_speed or (lambda _msg: settings.control.nominal_speed_mm_s)
         self.geometry = geometry_correction(settings)
         self.loop: ControlLoop | None = None
         self.last_slice: dict[str, Any] | None = None
@@ -76,12 +73,16 @@ class Feedback:
 
     # --- robot events ------------------------------------------------------------------------
 
+    def bead_speed(self, msg: BeadStart) -> float:
+        """The speed nominal_flow is meant for: the print program's, else the configured one."""
+        return msg.speed if msg.speed > 0 else self.settings.control.nominal_speed_mm_s
+
     def on_event(self, msg: Message) -> None:
         now = self.now()
         if isinstance(msg, BeadStart):
             if self.loop is not None:
                 self.loop.bead_start(target_section_mm2(msg.target_width, msg.target_height),
-                                     msg.nominal_flow, self.bead_speed(msg))
+                                     msg.nominal_flow, self.bead_speed(msg), msg.bead_id)
             self.geometry.start_bead(msg.bead_id, msg.layer, msg.target_width, msg.target_height)
             if self.store is not None:
                 self.store.add_bead(msg.bead_id, msg.layer, msg.target_width,

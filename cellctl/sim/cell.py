@@ -193,14 +193,15 @@ def end_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[float, f
 
 
 def laid_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[np.ndarray, np.ndarray]:
-    """Laid width and height minus the job's targets, every 0.5 mm from a bead width after
-    each bead's start to a bead width before its end (NaN where nothing was laid)."""
+    """Laid width and height minus the job's targets, every 0.5 mm from half a bead width
+    after each bead's start to half a bead width before its end (NaN where nothing was laid):
+    the whole bead but its end caps, whose rounded blobs no target describes (issue 14)."""
     errs_w, errs_h = [], []
     for bead in traj.beads:
         rec = beads.get(bead.id)
         if rec is None or len(rec.s) < 2:
             continue
-        s = np.arange(bead.width_mm, rec.s[-1] - bead.width_mm, 0.5)
+        s = np.arange(0.5 * bead.width_mm, rec.s[-1] - 0.5 * bead.width_mm + 1e-9, 0.5)
         errs_w.append(rec.width_at(s) - bead.width_mm)
         errs_h.append(rec.height_at(s) - bead.height_mm)
     w = np.concatenate(errs_w) if errs_w else np.array([np.nan])
@@ -260,10 +261,9 @@ async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: 
     store = RunStore(db_path or settings.store.path, cell=settings.cell.name,
                      settings=settings.model_dump(mode="json", by_alias=True),
                      durable=settings.store.durable, note=f"cellctl simulate {scenario}")
-    speeds = {b.id: b.speed_mm_s * time_scale for b in traj.beads}  # as the daemon sees them
     daemon = CellDaemon(scaled_for(settings, time_scale), camera=peers.camera,
                         actuator=actuator, store=store, faults=FaultLog(), robot_port=0,
-                        keep_results=True, bead_speed=lambda msg: speeds[msg.bead_id])
+                        keep_results=True)  # each bead's speed: its BEAD_START's
     await daemon.start()  # a StartupError: the caller closes the cell
     peers.start_robot(daemon.link.port)
     stop = asyncio.Event()
@@ -284,8 +284,8 @@ async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: 
 
 def _settled_rms(traj: Trajectory, beads: dict[int, BeadRecord],
                  edges: tuple[float, ...]) -> float:
-    """Width RMS error over the beads laid while a disturbance acted (all beads if none), a
-    bead width in from each end, leaving out what was laid within RECOVERY_S after each of
+    """Width RMS error over the beads laid while a disturbance acted (all beads if none), half
+    a bead width in from each end, leaving out what was laid within RECOVERY_S after each of
     its edges: what the flow loop holds once it has recovered. The layer above is left out:
     its beads carry the layer-to-layer height correction over the disturbed spot, which the
     process lays as extra width as well as height (docs/control.md)."""
@@ -300,7 +300,7 @@ def _settled_rms(traj: Trajectory, beads: dict[int, BeadRecord],
         s, t, w = a["s"][:n], a["t"][:n], a["width"][:n]
         if span is not None and (t[-1] < span[0] or t[0] > span[1]):
             continue
-        keep = (s >= bead.width_mm) & (s <= s[-1] - bead.width_mm)
+        keep = (s >= 0.5 * bead.width_mm) & (s <= s[-1] - 0.5 * bead.width_mm)
         for edge in edges:
             keep &= ~((t >= edge) & (t < edge + RECOVERY_S))
         errs.append(w[keep] - bead.width_mm)

@@ -384,18 +384,20 @@ class _FrameStreamer:
 
 async def _process(process: ProcessSim, traj: Trajectory, robot, valve, stop: asyncio.Event,
                    watch: ValveWatch, progress) -> None:
-    """The deposition, stepped in the trajectory's time from the valve's real setpoint."""
+    """The deposition from the valve's real setpoint: the valve and the hose on the job's
+    clock, which runs on while the robot waits for BEAD_GO; the tool where the program is."""
     t0, t1 = float(traj.t[0]), float(traj.t[-1])
     last = None
     while not stop.is_set():
-        tau = robot.program_time(time.monotonic())
+        now = time.monotonic()
+        t, tau = robot.job_time(now), robot.program_time(now)
         progress.value = min(max((tau - t0) / (t1 - t0), 0.0), 1.0)
-        if last is not None and tau > last:
+        if last is not None and t > last:
             u = valve.setpoint
-            process.step_along(traj, tau, tau - last, u)
+            process.step_along(traj, tau, t - last, u, clock_t=t)
             if abs(u - watch.safe_value) < 1e-9 and traj.bead_at(tau)[0] is not None:
-                watch.safe_while_laying_s += tau - last
-        last = tau
+                watch.safe_while_laying_s += t - last
+        last = t
         await asyncio.sleep(PROCESS_STEP_S)
 
 

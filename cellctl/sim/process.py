@@ -101,9 +101,11 @@ class ProcessSim:
         return g
 
     def step(self, t: float, dt: float, u: float, speed: float, bead: int | None,
-             s_mm: float) -> float:
+             s_mm: float, program_t: float | None = None) -> float:
         """One time step: the valve follows u, the flow reaches the nozzle a dead time later;
-        returns the area laid now (0 off a bead or at rest)."""
+        returns the area laid now (0 off a bead or at rest). `program_t`: where the job is, for
+        its disturbances and the record (t, if not given)."""
+        at = t if program_t is None else program_t
         a = 1.0 - math.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
         self._q_valve += a * (max(u, 0.0) - self._q_valve)
         self._delay.append((t + self.dead_time_s, self._q_valve))
@@ -114,23 +116,27 @@ class ProcessSim:
             return 0.0
         # q / v grows without bound as the tool stops: a real nozzle piles a blob of limited
         # size, and the rest runs off under it (the cap is that blob's section)
-        area = min(self.gain_at(t) * q / speed, self.max_area_mm2)
+        area = min(self.gain_at(at) * q / speed, self.max_area_mm2)
         w, h = self.section(area)
         rec = self.beads.setdefault(bead, BeadRecord())
         if not rec.s or s_mm > rec.s[-1]:
             rec.s.append(s_mm)
-            rec.t.append(t)
+            rec.t.append(at)
             rec.area.append(area)
             rec.width.append(w)
             rec.height.append(h)
             rec.setpoint.append(u)
         return area
 
-    def step_along(self, traj: Trajectory, t: float, dt: float, u: float) -> float:
-        """`step` with the tool where the trajectory has it at time t."""
+    def step_along(self, traj: Trajectory, t: float, dt: float, u: float,
+                   clock_t: float | None = None) -> float:
+        """`step` with the tool where the trajectory has it at program time t. `clock_t`: the
+        time the valve and the hose run on, when it runs ahead of the program (the robot
+        stood waiting for BEAD_GO); disturbances and the record stay on the program's."""
         b, s_mm = traj.bead_at(t)
         speed = float(traj.speed[traj.sample_index(t)])
-        return self.step(t, dt, u, speed, None if b is None else traj.beads[b].id, s_mm)
+        return self.step(clock_t if clock_t is not None else t, dt, u, speed,
+                         None if b is None else traj.beads[b].id, s_mm, program_t=t)
 
     def bead_size(self, bead: Bead) -> tuple[Callable, Callable]:
         """Width and height along a bead as laid so far (for TrajectoryScene's bead_size):

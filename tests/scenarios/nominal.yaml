@@ -8,6 +8,10 @@ expect:
   min_slices: 200
   width_rms_max_mm: 0.15     # the beads as laid, against the target (open loop drifts nowhere here)
   height_rms_max_mm: 0.15
+  # the flow brought up while the robot waits at each start (BEAD_GO): 0.33 mm on an idle
+  # machine, 2.2 mm before it (the valve's lag and the hose's delay along the first 6 mm)
+  width_start_max_mm: 0.6
+  width_end_max_mm: 0.3
   faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT, CAMERA_FAILED]
   # only the first tick of each bead starts from the safe value: ~0.1 s over the 10 beads on
   # an idle machine, 0.39 s seen beside the hog; a bead laid at the safe value costs 2 s
