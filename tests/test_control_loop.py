@@ -157,7 +157,8 @@ def make_gated(speed: list, **gate):
     valve, faults, clock, sent = FakeActuator(cfg), FaultLog(), Clock(), []
     controller = FlowController(ControllerParams(cfg.min, cfg.max, cfg.safe_value,
                                                  lag_s=0.15, dead_time_s=0.05))
-    loop = ControlLoop(controller, valve, faults, lambda: (speed[0], 0.0), clock=clock,
+    loop = ControlLoop(controller, valve, faults,
+                       lambda: (speed[0], speed[1] if len(speed) > 1 else 0.0), clock=clock,
                        go=lambda bead: sent.append((bead, clock.t)),
                        start_gate=StartGate(**gate))
     return loop, valve, faults, clock, sent
@@ -231,3 +232,21 @@ async def test_a_retract_holds_its_level_after_the_bead_end_then_the_safe_value(
     loop.link_lost()
     await run_for(loop, clock, 0.05)
     assert valve.setpoint == 0.0
+
+
+async def test_the_lead_on_the_speeds_trend_never_goes_past_the_programmed_speed():
+    """At the end of a start's ramp the pose fit still reads a large acceleration: v + a *
+    dead_time read 3x the bead's speed, and the flow followed it (a bump 3 mm into every
+    bead). The tool never goes faster than programmed, so neither does the lead."""
+    speed = [0.0, 0.0]
+    loop, valve, faults, clock, sent = make_gated(speed)
+    await valve.connect()
+    loop.bead_start(8.0, 2.0, 20.0, bead_id=1)
+    while not sent:
+        await run_for(loop, clock, 0.01)
+    speed[:] = [19.0, 2000.0]  # nearly there, still "accelerating" in the fit
+    await run_for(loop, clock, 0.5)
+    assert valve.setpoint == pytest.approx(loop.controller.feedforward(20.0), rel=0.02)
+    loop.bead_start(8.0, 2.0, 0.0)  # a bead whose speed nobody gave: the trend leads as ever
+    await run_for(loop, clock, 0.5)
+    assert valve.setpoint > 1.5 * loop.controller.feedforward(20.0)

@@ -125,6 +125,7 @@ class ControlLoop:
         self.go = go
         self.start_gate = start_gate
         self._start: _Start | None = None
+        self._bead_speed = 0.0  # the programmed speed of the bead being laid (0: unknown)
         # (level, seconds) after each BEAD_END before the safe value: a suck-back
         self.retract_level, self.retract_s = retract
         self._retract_until: float | None = None
@@ -146,6 +147,7 @@ class ControlLoop:
         self.controller.start_bead(target_area_mm2, nominal_flow, speed_mm_s)
         self.laying = True
         self._bead_start_t = self.clock()
+        self._bead_speed = speed_mm_s
         self._start = (_Start(bead_id, speed_mm_s, self._bead_start_t)
                        if self.go is not None and bead_id is not None and speed_mm_s > 0
                        else None)
@@ -232,6 +234,11 @@ class ControlLoop:
             starting = self._starting(now, v)
             if starting:  # the tool stands (or starts): command the bead's flow already
                 v, a = max(v, self._start.speed_mm_s), 0.0  # type: ignore[union-attr]
+            elif self._bead_speed > 0 and a > 0:  # the lead on the speed's trend never goes
+                # past the programmed speed: the tool does not (an override only slows it);
+                # at the end of a start's ramp the trend's lag read 3x the bead's flow
+                a = min(a, max(self._bead_speed - v, 0.0) / self.controller.params.dead_time_s
+                        if self.controller.params.dead_time_s > 0 else a)
             u = self.controller.tick(now, v, a,
                                      laying=self.laying and (sample is not None or starting))
             if starting:
