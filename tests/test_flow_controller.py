@@ -86,6 +86,25 @@ def test_a_gain_observation_moves_the_estimate_by_alpha_in_the_log() -> None:
     assert c.on_slice(0.6, 0.0, AREA, 1.0) is None  # no speed: nothing to learn
 
 
+def test_the_gain_learnt_is_the_processs_and_carries_to_a_bead_with_another_nominal() -> None:
+    """G belongs to the material and the nozzle. A bead whose nominal flow implies another G
+    (the print program's guess: speed-ramp's arc, 99 against the U's 128) starts from the G
+    measured; before anything is measured, a bead's nominal is all there is."""
+    c = fresh()
+    c.start_bead(AREA, 1.0, 20.0)  # nominal G = AREA * 20 / 1.0
+    assert c.gain == pytest.approx(AREA * 20.0)
+    c.start_bead(AREA, 2.0, 20.0)  # nothing measured yet: the new nominal
+    assert c.gain == pytest.approx(AREA * 10.0)
+    for k in range(100):
+        c.tick(0.01 * k, 20.0)
+    c.on_slice(0.5, 20.0, AREA * 0.9, 1.0)  # the process lays 10 % less than the nominal
+    learnt = c.gain_at(1.0)
+    assert learnt == pytest.approx(AREA * 10.0 * 0.9 ** 0.8, rel=0.01)
+    c.start_bead(0.5 * AREA, 0.4, 15.0)  # another bead, another guess (G = 0.5 AREA * 37.5)
+    assert c.gain_at(1.0) == pytest.approx(learnt)
+    assert c.feedforward(15.0) == pytest.approx(0.5 * AREA * 15.0 / learnt)
+
+
 def test_closed_loop_removes_a_drift_and_a_step_without_a_camera() -> None:
     speed = lambda t: 20.0  # noqa: E731
     for dist in (drift(0.3, 0.0, 10.0), step(0.3, 3.0)):

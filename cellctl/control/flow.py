@@ -96,10 +96,16 @@ class FlowController:
 
     def start_bead(self, target_area_mm2: float, nominal_flow: float, speed_mm_s: float) -> None:
         """BEAD_START: the job's target and its nominal flow at its nominal speed give the
-        model's gain; what was learnt about the process (the estimate) is kept."""
+        model's gain. What was learnt about the process is kept as the gain itself: G is the
+        material's and the nozzle's, not the bead's, so a bead whose nominal flow implies
+        another G (a print program's guess) starts from the G measured, not from its ratio
+        to the guess (speed-ramp's second bead was laid 13 % wide for 25 mm)."""
         self.target_area_mm2 = target_area_mm2
         if nominal_flow > 0 and speed_mm_s > 0:
-            self.nominal_gain = target_area_mm2 * speed_mm_s / nominal_flow
+            nominal = target_area_mm2 * speed_mm_s / nominal_flow
+            if self._t_obs is not None:  # measured: the same G against the new nominal
+                self.log_gain += math.log(self.nominal_gain / nominal)
+            self.nominal_gain = nominal
 
     @property
     def last_command(self) -> float | None:
