@@ -169,6 +169,7 @@ async def test_the_flow_comes_up_with_the_tool_standing_and_go_goes_once_it_reac
     loop, valve, faults, clock, sent = make_gated(speed)
     await valve.connect()
     loop.bead_start(8.0, 2.0, 20.0, bead_id=7)
+    loop.seen()  # the last bead's last mark, measured while this one waits: not this bead's
     q_bead = loop.controller.feedforward(20.0)  # 2.0: the flow the bead is laid with
     await run_for(loop, clock, 0.04)
     assert valve.setpoint > q_bead and not sent  # led (the lag) with the tool still at rest

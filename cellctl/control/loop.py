@@ -295,8 +295,10 @@ class ControlLoop:
 
     def _send_go(self, st: _Start, now: float) -> None:
         st.go_t = now
-        if self._last_slice_t is None:  # the staleness clock runs from when the tool goes
-            self._bead_start_t = now
+        # the staleness clock runs from when the tool goes: a slice before it was the last
+        # bead's (its last marks, measured after its end), not this one's (nominal: one
+        # CONTROL_STALE in a benchmark run, the clock started by such a slice in the wait)
+        self._bead_start_t, self._last_slice_t = now, None
         if self.go is not None:
             self.go(st.bead_id)
 
