@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from cellctl.cli import main
-from cellctl.store import RunStore, StoreError, connect, laid_rows, runs, write_laid
+from cellctl.store import RunStore, StoreError, connect, laid_rows, runs, slice_rows, write_laid
 from cellctl.store.db import MIGRATIONS
 
 WRITER = """
@@ -211,3 +211,20 @@ def test_a_version_3_database_is_migrated_and_keeps_its_runs(tmp_path) -> None:
     con.close()
     assert write_laid(db, 1, [laid_row(10, 0.0)]) == 1
     assert [(r["id"], r["slices"]) for r in runs(db)] == [(1, 1)]
+
+
+def test_a_batch_of_slices_lands_whole_or_not_at_all(tmp_path) -> None:
+    """The connection is in autocommit mode, where `with db:` opens no transaction: a batch
+    whose second row failed kept its first. The store's writes are transactions now."""
+    store = RunStore(tmp_path / "runs.sqlite", cell="test", settings={})
+    store.add_slice(record(0), defer=True)
+    store.add_slice({**record(1), "t": None}, defer=True)  # t is NOT NULL: the batch fails
+    with pytest.raises(sqlite3.IntegrityError):
+        store.commit_pending()
+    db = connect(tmp_path / "runs.sqlite")
+    assert db.execute("SELECT COUNT(*) FROM slices").fetchone()[0] == 0
+    db.close()
+    store._pending = [p for p in store._pending if p["t"] is not None]
+    store.commit_pending()  # the store is still usable
+    store.finish()
+    assert [r["idx"] for r in slice_rows(tmp_path / "runs.sqlite", store.run_id)] == [0]

@@ -16,6 +16,7 @@ old database is brought up to date when opened. The schema is documented in docs
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sqlite3
@@ -156,6 +157,20 @@ def _migrate(db: sqlite3.Connection, path: Path) -> None:
         db.executescript("BEGIN;" + MIGRATIONS[v] + f"; PRAGMA user_version={v + 1}; COMMIT;")
 
 
+@contextlib.contextmanager
+def transaction(db: sqlite3.Connection) -> Iterator[sqlite3.Connection]:
+    """The statements inside, committed together or not at all. The connection is in
+    autocommit mode (`isolation_level=None`), where `with db:` opens no transaction: each
+    statement committed on its own, and a batch of slices could land in part."""
+    db.execute("BEGIN")
+    try:
+        yield db
+    except BaseException:
+        db.execute("ROLLBACK")
+        raise
+    db.execute("COMMIT")
+
+
 class RunStore:
     """One run's writer. Every `add_*` commits before it returns. Thread-safe: the loop
     writes slices while a device thread may raise a fault (CAMERA_TIMEOUT), and one
@@ -170,7 +185,7 @@ class RunStore:
         # a run still 'running' was interrupted (the daemon was killed): say so
         self.interrupted = [r["id"] for r in self.db.execute(
             "SELECT id FROM runs WHERE state = 'running'")]
-        with self.db:
+        with transaction(self.db):
             self.db.execute("UPDATE runs SET state = 'interrupted', ended = COALESCE(ended, ?) "
                             "WHERE state = 'running'", (now,))
             cur = self.db.execute(
@@ -205,7 +220,7 @@ class RunStore:
     def _commit_pending_locked(self) -> None:
         if not self._pending:
             return
-        with self.db:
+        with transaction(self.db):
             self.db.executemany(f"INSERT OR REPLACE INTO slices ({', '.join(SLICE_COLUMNS)}) "
                                 f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})",
                                 self._pending)
@@ -213,7 +228,7 @@ class RunStore:
         self._pending.clear()
 
     def add_gap(self, record: dict[str, Any]) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("INSERT INTO gaps VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (
                 self.run_id, record["bead_id"], record["layer"], record["first_index"],
                 record["last_index"], record["s_from_mm"], record["s_to_mm"], record["reason"]))
@@ -227,38 +242,38 @@ class RunStore:
             self.add_gap(record)
 
     def add_event(self, t: float, kind: str, detail: dict[str, Any] | None = None) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("INSERT INTO events VALUES (?, ?, ?, ?)",
                             (self.run_id, t, kind, json.dumps(detail or {})))
 
     def add_bead(self, bead_id: int, layer: int, width: float, height: float, flow: float,
                  t_start: float) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("INSERT OR REPLACE INTO beads VALUES (?, ?, ?, ?, ?, ?, ?, NULL)",
                             (self.run_id, bead_id, layer, width, height, flow, t_start))
 
     def start_job(self, name: str, t: float) -> None:
         """JOB_START: a job row; the layers and beads that follow belong to it."""
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self._end_open(t)
             cur = self.db.execute("INSERT INTO jobs (run_id, name, t_start) VALUES (?, ?, ?)",
                                   (self.run_id, name, t))
         self.job_id = int(cur.lastrowid)
 
     def end_job(self, t: float) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self._end_open(t)
         self.job_id = None
 
     def start_layer(self, layer: int, t: float) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("UPDATE layers SET t_end = ? WHERE run_id = ? AND t_end IS NULL",
                             (t, self.run_id))
             self.db.execute("INSERT INTO layers VALUES (?, ?, ?, ?, NULL)",
                             (self.run_id, self.job_id, layer, t))
 
     def end_bead(self, bead_id: int, t: float) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("UPDATE beads SET t_end = ? WHERE run_id = ? AND bead_id = ?",
                             (t, self.run_id, bead_id))
 
@@ -269,14 +284,14 @@ class RunStore:
                             (t, self.run_id))
 
     def add_correction(self, t: float, cause: str, value: float | None, detail: str) -> None:
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("INSERT INTO corrections VALUES (?, ?, ?, ?, ?)",
                             (self.run_id, t, cause, value, detail))
 
     def add_fault(self, t: float, code: str, severity: str, message: str, detail: str,
                   action: str, repeats: int = 0) -> None:
         """`t` on the monotonic clock, like every other record (Fault.monotonic)."""
-        with self._lock, self.db:
+        with self._lock, transaction(self.db):
             self.db.execute("INSERT INTO faults VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                             (self.run_id, t, code, severity, message, detail, action, repeats))
 
@@ -285,14 +300,14 @@ class RunStore:
         after the write (the slice itself was committed before, or is now)."""
         with self._lock:
             self._commit_pending_locked()
-            with self.db:
+            with transaction(self.db):
                 self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
                                 "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
 
     def finish(self, state: str = "finished") -> None:
         with self._lock:
             self._commit_pending_locked()
-            with self.db:
+            with transaction(self.db):
                 self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
                                 (state, time.time(), self.run_id))
         self.db.close()
@@ -322,17 +337,10 @@ def write_laid(path: str | Path, run_id: int, rows: Iterable[dict[str, Any]]) ->
     try:
         if db.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone() is None:
             raise StoreError(f"{path}: no run {run_id} to write what was laid into")
-        # an explicit transaction: the connection is in autocommit mode, where `with db:`
-        # would commit the DELETE and each INSERT on its own
-        db.execute("BEGIN")
-        try:
+        with transaction(db):
             db.execute("DELETE FROM laid WHERE run_id = ?", (run_id,))
             db.executemany(f"INSERT INTO laid ({', '.join(LAID_COLUMNS)}) VALUES "
                            f"({', '.join('?' * len(LAID_COLUMNS))})", values)
-        except BaseException:
-            db.execute("ROLLBACK")
-            raise
-        db.execute("COMMIT")
     except sqlite3.IntegrityError as exc:
         raise StoreError(f"{path}: run {run_id}'s laid rows do not fit ({exc}); each "
                          f"(bead_id, s_mm) once") from None
