@@ -6,7 +6,10 @@ or a gap in every scenario. The width figures are the truth the process laid aga
 job's target (the "settled" one leaves out the second after each edge of a disturbance),
 half a bead width in from each end (the end caps, whose blobs no target describes); the ends
 are scored beside them (issue 14): start / end = mean |laid width - target| over each bead's
-first / last bead width, caps included.
+first / last bead width, caps included; "worst bead %" = the largest |laid - target| / target
+in the scored window, any bead (issue 14: <= 10 % for nominal and speed-ramp); "end slices" =
+the ok slices within a bead width of an end off the laid width by more than 0.2 mm (issue 14:
+none), of how many, and the largest such difference.
 Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
 """
 
@@ -19,6 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import numpy as np  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
 from cellctl.config import load_settings  # noqa: E402
@@ -32,7 +36,8 @@ def _row(name: str, d: dict) -> str:
     faults = ", ".join(f"{k} x{v}" if v > 1 else k for k, v in sorted(d["faults"].items()))
     return (f"| {name} | {d['slices']} / {d['gaps']} | {d['width_rms_error_mm']} / "
             f"{d['width_max_abs_error_mm']} | {d['width_rms_settled_mm']} | "
-            f"{d['width_start_error_mm']} / {d['width_end_error_mm']} | "
+            f"{d['width_start_error_mm']} / {d['width_end_error_mm']} | {d['width_worst_pct']} | "
+            f"{d['end_slices_over_0_2_mm']} of {d['end_slices_ok']} / {d['end_slice_max_abs_mm']} | "
             f"{d['height_rms_error_mm']} | {d['safe_while_laying_s']} | {d['latency_p99_ms']} | "
             f"{d['wall_s']} | {faults} |")
 
@@ -41,9 +46,9 @@ def main() -> int:
     configure_logging("json", "error")
     print(f"== the simulated cell, every scenario, {machine()}")
     print("| scenario | slices / gap marks | width RMS / max mm | settled width RMS mm | "
-          "width start / end error mm | height RMS mm | valve safe while laying s | "
-          "latency p99 ms | wall s | faults |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "width start / end error mm | worst bead % | end slices > 0.2 mm / max mm | "
+          "height RMS mm | valve safe while laying s | latency p99 ms | wall s | faults |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, closed in [(s, True) for s in SCENARIOS] + [("flow-drift", False)]:
@@ -59,6 +64,15 @@ def main() -> int:
     lost = {k: MARKS - (r.slices + r.gaps) for k, r in results.items()
             if k != "speed-ramp" and r.slices + r.gaps != MARKS}
     check("every mark a slice or a gap", not lost, f"unaccounted: {lost or 'none'}")
+    for name in ("nominal", "speed-ramp"):  # issue 14
+        worst = results[name].width_worst_relative
+        check(f"{name}: every bead laid within +-10 % from 0.5 w to 0.5 w",
+              worst <= 0.10, f"worst {100 * worst:.1f} %")
+        ends = results[name].end_slice_errors_mm
+        off = int(np.sum(np.abs(ends) > 0.2))
+        check(f"{name}: end slices within 0.2 mm of laid, or ok: false", off == 0,
+              f"{off} of {ends.size} ok end slices off by more"
+              + (f", worst {np.max(np.abs(ends)):.2f} mm" if ends.size else ""))
     return summary()
 
 

@@ -136,3 +136,26 @@ def test_the_ends_are_scored_beside_the_windowed_width() -> None:
     assert np.nanmax(np.abs(w)) < 1e-9  # the window, half a bead width in, sees none of it
     beads[traj.beads[0].id].width[35] = 7.0  # at s = 3.5 mm: inside the window
     assert np.nanmax(np.abs(laid_errors(traj, beads)[0])) > 0.5
+
+
+def test_the_worst_bead_and_the_end_slices_are_scored_against_what_was_laid() -> None:
+    """Issue 14's numbers as the summary reports them: the worst |laid - target| / target in
+    the scored window, and the ok end slices' measured - laid width."""
+    from cellctl.sim.cell import end_slice_errors, scenario_trajectory, worst_relative_width
+    from cellctl.sim.process import BeadRecord
+
+    traj = scenario_trajectory("nominal")
+    s = np.round(np.arange(0.0, 50.0 + 1e-9, 0.5), 6)
+    width = np.full_like(s, 6.0)
+    width[s < 3.0] = 9.0  # the start cap: outside the window, not scored
+    width[s == 20.0] = 6.9  # +15 % mid-bead
+    beads = {b.id: BeadRecord(s=list(s), t=list(s), area=list(width), width=list(width),
+                              height=[2.0] * len(s), setpoint=[1.0] * len(s))
+             for b in traj.beads[:1]}
+    assert worst_relative_width(traj, beads) == pytest.approx(0.15)
+    bead = traj.beads[0].id
+    slices = [{"bead_id": bead, "s_mm": 5.0, "ok": True, "width_mm": 6.25},  # an end: +0.25
+              {"bead_id": bead, "s_mm": 47.5, "ok": True, "width_mm": 5.9},  # an end: -0.1
+              {"bead_id": bead, "s_mm": 2.5, "ok": False, "width_mm": 12.0},  # ok: false
+              {"bead_id": bead, "s_mm": 25.0, "ok": True, "width_mm": 7.0}]  # mid-bead
+    np.testing.assert_allclose(end_slice_errors(traj, beads, slices), [0.25, -0.1])

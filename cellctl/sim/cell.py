@@ -98,6 +98,10 @@ class CellResult:
     # bead's first and last bead width, all beads
     width_start_error_mm: float = math.nan
     width_end_error_mm: float = math.nan
+    # the worst bead's largest |laid - target| / target in the scored window (issue 14: 10 %)
+    width_worst_relative: float = math.nan
+    # measured - laid width of the ok slices within a bead width of an end (issue 14: 0.2 mm)
+    end_slice_errors_mm: np.ndarray = field(default_factory=lambda: np.array([]))
 
     def summary(self) -> dict[str, Any]:
         def r(v: float) -> float | None:
@@ -114,7 +118,12 @@ class CellResult:
                 "safe_while_laying_s": round(self.safe_while_laying_s, 2),
                 "width_rms_settled_mm": r(self.width_rms_settled_mm),
                 "width_start_error_mm": r(self.width_start_error_mm),
-                "width_end_error_mm": r(self.width_end_error_mm)}
+                "width_end_error_mm": r(self.width_end_error_mm),
+                "width_worst_pct": r(100.0 * self.width_worst_relative),
+                "end_slices_ok": int(self.end_slice_errors_mm.size),
+                "end_slices_over_0_2_mm": int(np.sum(np.abs(self.end_slice_errors_mm) > 0.2)),
+                "end_slice_max_abs_mm": (r(float(np.max(np.abs(self.end_slice_errors_mm))))
+                                         if self.end_slice_errors_mm.size else None)}
 
 
 def scaled_for(settings: Settings, time_scale: float) -> Settings:
@@ -192,21 +201,52 @@ def end_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[float, f
     return mean(starts), mean(ends)
 
 
-def laid_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[np.ndarray, np.ndarray]:
-    """Laid width and height minus the job's targets, every 0.5 mm from half a bead width
-    after each bead's start to half a bead width before its end (NaN where nothing was laid):
-    the whole bead but its end caps, whose rounded blobs no target describes (issue 14)."""
-    errs_w, errs_h = [], []
+def _scored(traj: Trajectory, beads: dict[int, BeadRecord]):
+    """(bead, its record, the arc lengths scored) for every bead laid: every 0.5 mm from half
+    a bead width after its start to half a bead width before its end, the whole bead but its
+    end caps, whose rounded blobs no target describes (issue 14)."""
     for bead in traj.beads:
         rec = beads.get(bead.id)
         if rec is None or len(rec.s) < 2:
             continue
-        s = np.arange(0.5 * bead.width_mm, rec.s[-1] - 0.5 * bead.width_mm + 1e-9, 0.5)
+        yield bead, rec, np.arange(0.5 * bead.width_mm,
+                                   rec.s[-1] - 0.5 * bead.width_mm + 1e-9, 0.5)
+
+
+def laid_errors(traj: Trajectory, beads: dict[int, BeadRecord]) -> tuple[np.ndarray, np.ndarray]:
+    """Laid width and height minus the job's targets over `_scored`'s window (NaN where
+    nothing was laid)."""
+    errs_w, errs_h = [], []
+    for bead, rec, s in _scored(traj, beads):
         errs_w.append(rec.width_at(s) - bead.width_mm)
         errs_h.append(rec.height_at(s) - bead.height_mm)
     w = np.concatenate(errs_w) if errs_w else np.array([np.nan])
     h = np.concatenate(errs_h) if errs_h else np.array([np.nan])
     return w, h
+
+
+def worst_relative_width(traj: Trajectory, beads: dict[int, BeadRecord]) -> float:
+    """The largest |laid width - target| / target over `_scored`'s window, any bead: issue
+    14's "every bead within +-10 % from 0.5 w to 0.5 w" (NaN: nothing laid)."""
+    worst = [float(np.max(np.abs(rec.width_at(s) - bead.width_mm))) / bead.width_mm
+             for bead, rec, s in _scored(traj, beads) if len(s)]
+    return max(worst) if worst else math.nan
+
+
+def end_slice_errors(traj: Trajectory, beads: dict[int, BeadRecord],
+                     slices: list[dict[str, Any]]) -> np.ndarray:
+    """Measured minus laid width of every slice reported ok within a bead width of either
+    end of what was laid: issue 14's "within 0.2 mm of the laid width there, or ok: false"."""
+    width = {b.id: b.width_mm for b in traj.beads}
+    out = []
+    for r in slices:
+        rec = beads.get(r["bead_id"])
+        if not r["ok"] or rec is None or len(rec.s) < 2 or r["width_mm"] is None:
+            continue
+        s, w = float(r["s_mm"]), width[r["bead_id"]]
+        if s <= w or s >= rec.s[-1] - w:
+            out.append(float(r["width_mm"]) - float(rec.width_at(np.array([s]))[0]))
+    return np.array(out)
 
 
 async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = True,
@@ -246,6 +286,10 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     result.width_rms_settled_mm = _settled_rms(traj, outcome.beads,
                                                disturbances_for(scenario, traj)[1])
     result.width_start_error_mm, result.width_end_error_mm = end_errors(traj, outcome.beads)
+    result.width_worst_relative = worst_relative_width(traj, outcome.beads)
+    slices = [r for r in (daemon.capture.results if daemon.capture is not None else [])
+              if r["type"] == "slice"]
+    result.end_slice_errors_mm = end_slice_errors(traj, outcome.beads, slices)
     return result
 
 
