@@ -86,3 +86,19 @@ def test_result_has_no_nan(rng):
     for key, value in prof.to_dict().items():
         if isinstance(value, float):
             assert math.isfinite(value), key
+
+
+def test_a_flat_slice_whose_heights_differ_by_a_subnormal_number_is_measured_quietly():
+    """Hypothesis found it: z spanning 5e-324 made the binning's sort key 0 * inf = NaN (a
+    RuntimeWarning, and a sort on NaN keys)."""
+    import warnings
+
+    from cellctl.profiler.binning import cross_section
+
+    x = np.linspace(-5.0, 5.0, 200)
+    z = np.zeros_like(x)
+    z[7] = 5e-324
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        section = cross_section(x, z, 0.25)
+    assert np.all(np.isfinite(section.h))

@@ -64,7 +64,9 @@ def cross_section(
     # (lexsort on the two keys costs twice as much; ties in z leave the medians alone)
     z_lo = float(z.min())
     z_span = float(z.max()) - z_lo
-    order = np.argsort(b + (z - z_lo) * (0.5 / z_span)) if z_span > 0 else np.argsort(b)
+    # a span below 1e-9 mm is flat (a subnormal one made 0.5 / span infinite, and 0 * inf NaN:
+    # hypothesis found it)
+    order = np.argsort(b + (z - z_lo) * (0.5 / z_span)) if z_span > 1e-9 else np.argsort(b)
     med = z[order[np.minimum(starts + counts // 2, b.size - 1)]]
     occ = counts.nonzero()[0]
     m = med[occ]
