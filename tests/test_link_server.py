@@ -80,11 +80,15 @@ async def test_a_session_streams_poses_and_events_in_order(trajectory):
     times = [e.robot_time for e in events]
     assert times == sorted(times)
     assert _codes(faults) == ["LINK_LOST"]  # the fake hangs up at the end of its job
-    # where was the tool: at the last pose's PC time the buffer answers with that pose
-    last = link.buffer.latest()
-    assert last is not None
-    hit = link.buffer.pose_at(last.pc_t - 0.001)
-    assert hit is not None and np.linalg.norm(hit.position - last.position) < 5.0
+    # where was the tool: at a PC time between the last two poses that are not a hole (on a
+    # busy machine the very last ticks may be one, and the buffer rightly answers "no pose"
+    # there: the query 1 ms before the last pose failed under stress-ng), the buffer answers
+    # with the pose between them
+    t, pos = link.buffer.samples_after_robot(-np.inf)
+    i = int(np.flatnonzero(np.diff(t) < 0.5 * link.buffer.max_gap_s)[-1])
+    hit = link.buffer.pose_at(link.clock.to_pc(0.5 * (t[i] + t[i + 1])))
+    assert hit is not None
+    np.testing.assert_allclose(hit.position, 0.5 * (pos[i] + pos[i + 1]), atol=0.5)
     await link.close()
 
 
