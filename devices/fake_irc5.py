@@ -94,7 +94,6 @@ class FakeIRC5:
         self._resumed = asyncio.Event()
         self._clock_jump = 0.0
         self._t0 = 0.0
-        self._waited_s = 0.0  # PC seconds the program stood waiting for BEAD_GO, so far
         # (bead id, PC time, program time) of the wait going on
         self._wait: tuple[int, float, float] | None = None
         self._waits: list[tuple[float, float]] = []  # (program time, PC s) of each wait over
@@ -115,7 +114,7 @@ class FakeIRC5:
     def program_time(self, pc_t: float) -> float:
         """Where in the job the program is, in trajectory time: it stands still while it waits
         for BEAD_GO."""
-        waited = self._waited_s
+        waited = sum(w for _, w in self._waits)
         if self._wait is not None:
             waited += max(pc_t - self._wait[1], 0.0)
         return (pc_t - self._t0 - waited) * self.cfg.time_scale + float(self.traj.t[0])
@@ -138,7 +137,6 @@ class FakeIRC5:
         waited = max(pc_t - self._wait[1], 0.0)
         self._waits.append((self._wait[2], waited))  # the event's own time: not counted
         # for itself by pc_time (a float's rounding of program_time(pc) once was)
-        self._waited_s += waited
         self._wait = None
         if bead_id is None:
             self.report.go_timeouts += 1

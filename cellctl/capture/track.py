@@ -126,10 +126,9 @@ class BeadTrack:
         the end loses no length (the path takes the chord from the last pose to it)."""
         self.end_robot_t = robot_t
         if position_mm is not None and self._t:
+            # marks already made from poses past the end (the reader ran ahead of the
+            # event) are not the bead's: the scheduler withdraws those past marks_total()
             self._place(robot_t, position_mm)
-            # marks made from poses past the end (the reader ran ahead of the event) are not
-            # the bead's: the scheduler drops those at and beyond marks_total()
-            self._next_index = min(self._next_index, self.marks_total())
         elif self._tip is not None and self._t and self._tip[0] > self._t[-1]:
             t, p = self._tip
             self._append(t, p, self._s[-1] + float(np.linalg.norm(p - self._p[-1])))

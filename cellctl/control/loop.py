@@ -231,14 +231,13 @@ class ControlLoop:
             v, a = sample if sample is not None else (0.0, 0.0)
             if self.area_scale_fn is not None:
                 self.controller.area_scale = self.area_scale_fn()
-            starting = self._starting(now, v)
+            starting, dead = self._starting(now, v), self.controller.params.dead_time_s
             if starting:  # the tool stands (or starts): command the bead's flow already
                 v, a = max(v, self._start.speed_mm_s), 0.0  # type: ignore[union-attr]
-            elif self._bead_speed > 0 and a > 0:  # the lead on the speed's trend never goes
-                # past the programmed speed: the tool does not (an override only slows it);
-                # at the end of a start's ramp the trend's lag read 3x the bead's flow
-                a = min(a, max(self._bead_speed - v, 0.0) / self.controller.params.dead_time_s
-                        if self.controller.params.dead_time_s > 0 else a)
+            elif self._bead_speed > 0 and a > 0 and dead > 0:  # the lead on the speed's trend
+                # never goes past the programmed speed: the tool does not (an override only
+                # slows it); at the end of a start's ramp the trend's lag read 3x the flow
+                a = min(a, max(self._bead_speed - v, 0.0) / dead)
             u = self.controller.tick(now, v, a,
                                      laying=self.laying and (sample is not None or starting))
             if starting:

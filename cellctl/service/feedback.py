@@ -40,7 +40,6 @@ from cellctl.store import RunStore
 LATENCY_WINDOW = 2048  # the last slices' latencies kept for the status and the summary
 
 
-
 class Feedback:
     """Wire `on_event` into the robot link, `on_record` into the capture service as its sink,
     and `after_step` into the control loop (the daemon does all three)."""
