@@ -89,9 +89,9 @@ def _scheduler():
     return sched, buffer, clock
 
 
-def _pose(buffer, clock, i: int, y: float) -> None:
+def _pose(buffer, clock, i: int, y: float, x: float = 0.0) -> None:
     t = i / 250.0
-    buffer.append(PoseSample(t, t, np.array([0.0, y, 2.0]), np.array([0.0, 0.0, 1.0, 0.0]), i))
+    buffer.append(PoseSample(t, t, np.array([x, y, 2.0]), np.array([0.0, 0.0, 1.0, 0.0]), i))
     clock.update(t, t)
 
 
@@ -160,6 +160,26 @@ def test_a_pose_stall_across_the_bead_end_is_a_gap_not_a_lost_mark() -> None:
     assert [(g.first_index, g.last_index, g.reason) for g in gaps] == [
         (0, 6, GapReason.BEAD_END), (7, 8, GapReason.POSE_GAP)]  # 17.5 and 20 mm: unseen
     assert sched.counters.marks == 9 == sched.counters.gap_marks
+
+
+def test_the_marks_inside_a_pose_hole_across_a_corner_are_a_pose_gap_and_none_is_lost() -> None:
+    """20 mm/s along y to 10 mm, a right-angle turn, along x to 10 mm; the pose ticks stall
+    for 0.3 s around the corner. The marks the nozzle passed unseen there are a `pose_gap`;
+    the bead keeps its 20 mm and all 9 of its marks."""
+    sched, buffer, clock = _scheduler()
+    for i in range(500):
+        _pose(buffer, clock, i, 0.0)
+    sched.bead_start(BeadInfo(1, 0, 6.0, 2.0), 2.0, np.array([0.0, 0.0, 2.0]))
+    for i in range(501, 751):
+        if 570 < i < 645:  # 2.28-2.58 s: 5.6 to 11.6 mm of path unseen
+            continue
+        u = 20.0 * (i - 500) / 250.0
+        _pose(buffer, clock, i, min(u, 10.0), max(u - 10.0, 0.0))
+    sched.bead_end(1, 3.0, np.array([10.0, 10.0, 2.0]))
+    sched.finish()
+    gaps = sched.take_gaps()
+    assert sched.counters.marks == 9 == sched.counters.gap_marks
+    assert (3, 4, GapReason.POSE_GAP) in [(g.first_index, g.last_index, g.reason) for g in gaps]
 
 
 def test_bead_events_that_say_where_the_tool_stood_cover_pose_stalls_at_both_ends() -> None:

@@ -205,3 +205,53 @@ def test_a_pose_stall_across_the_end_with_the_end_position_keeps_every_mark_in_p
     assert [m.index for m in marks] == list(range(21)) and track.marks_total() == 21
     np.testing.assert_allclose(marks[-1].position_mm, [0.0, 50.0, 2.0], atol=1e-6)
     assert marks[-1].robot_t == pytest.approx(102.0)
+
+
+def corner(speed: float = 40.0, leg_mm: float = 30.0, rate: float = 250.0, t0: float = 100.0):
+    """Along y for `leg_mm`, a 90-degree turn, along x for `leg_mm`, at a constant speed."""
+    t = t0 + np.arange(int(2 * leg_mm / speed * rate) + 1) / rate
+    u = speed * (t - t0)
+    pos = np.column_stack([np.clip(u - leg_mm, 0.0, None), np.minimum(u, leg_mm),
+                           np.full_like(t, 2.0)])
+    return t, pos
+
+
+def test_a_pose_hole_across_a_corner_keeps_the_bead_whole_and_leaves_its_inside_unplaced() -> None:
+    """CI under stress-ng: the pose ticks stalled for a stretch that spanned a corner. The
+    chord across it cut the corner, the bead came out short and its last two marks were never
+    made, neither a slice nor a gap. Across the hole the track now reckons the nozzle's travel
+    from its speed either side: the bead keeps its length and its marks, the marks inside the
+    hole say they have no known place, and those after it sit where the bead does."""
+    t, pos = corner()  # 60 mm at 40 mm/s
+    hole = (t > 100.6) & (t < 100.9)  # 12 mm of path, 6 mm either side of the corner
+    track = BeadTrack(INFO, 100.0, 2.5, start_position_mm=pos[0])
+    marks = feed(track, t[~hole], pos[~hole])
+    track.end(float(t[-1]), pos[-1])
+    marks += track.new_marks()
+    assert track.length_mm == pytest.approx(60.0, abs=0.15)  # the chord alone: 56.5 mm
+    assert [m.index for m in marks] == list(range(25)) and track.marks_total() == 25
+    inside = [m.s_mm for m in marks if m.in_pose_hole]
+    assert inside == [25.0, 27.5, 30.0, 32.5, 35.0]  # 24.0 < s < 36.0
+    for m in marks:  # the rest lie on the path at their arc length
+        if not m.in_pose_hole:
+            truth = [0.0, m.s_mm, 2.0] if m.s_mm <= 30.0 else [m.s_mm - 30.0, 30.0, 2.0]
+            np.testing.assert_allclose(m.position_mm, truth, atol=0.15)
+
+
+def test_a_pose_hole_on_a_straight_is_its_chord_and_a_stop_inside_one_invents_no_length() -> None:
+    t, pos = line(speed=25.0, seconds=2.0)  # 50 mm
+    hole = (t > 100.8) & (t < 101.2)
+    track = BeadTrack(INFO, 100.0, 2.5, start_position_mm=pos[0])
+    marks = feed(track, t[~hole], pos[~hole])
+    track.end(float(t[-1]), pos[-1])
+    marks += track.new_marks()
+    assert track.length_mm == pytest.approx(50.0, abs=1e-6)
+    assert len(marks) == 21 and not any(m.in_pose_hole for m in marks)  # all measurable
+    # the robot stood for 1 s (a hold) and the poses stalled from its stop to past its
+    # restart: across the 1.6 mm stretch at most its 41 % is added, never 25 mm/s x 1 s
+    t2 = np.concatenate([t[t <= 101.0], t[t > 101.0] + 1.0])
+    stop = (t2 > 100.99) & (t2 < 102.05)
+    track = BeadTrack(INFO, 100.0, 2.5, start_position_mm=pos[0])
+    feed(track, t2[~stop], pos[~stop])
+    track.end(float(t2[-1]), pos[-1])
+    assert 50.0 <= track.length_mm < 50.7 and track.marks_total() == 21

@@ -42,8 +42,9 @@ class GapReason(StrEnum):
     OUT_OF_VIEW = "out_of_view"  # in the window, but the slice box was not inside the image
     BEAD_END = "bead_end"  # the bead ended (or the job, or the next bead began) first
     NO_POSE = "no_pose"  # frames came, but without a pose at their exposure
-    POSE_GAP = "pose_gap"  # the pose stream stalled across the bead's end: the marks the
-    # nozzle went past unseen (track.reckon_end) have no known place
+    POSE_GAP = "pose_gap"  # the pose stream stalled across the bead's end, or across a turn
+    # of its path: the marks the nozzle went past unseen (track.reckon_end, a pose hole
+    # reckoned by the track) have no known place
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,8 +206,12 @@ class CaptureScheduler:
 
     def _collect(self, bead: _Open) -> None:
         new = bead.track.new_marks()
-        bead.pending.extend(new)
         self.counters.marks += len(new)
+        for mark in new:  # a mark the pose stream missed the place of is a gap at once
+            if mark.in_pose_hole:
+                self._gap(bead, mark)
+            else:
+                bead.pending.append(mark)
 
     # --- frames ---------------------------------------------------------------------------
 
@@ -300,7 +305,7 @@ class CaptureScheduler:
     # --- gaps -----------------------------------------------------------------------------
 
     def _reason(self, bead: _Open, mark: Mark, closing: bool) -> GapReason:
-        if mark.s_mm > bead.track.length_mm + bead.track.end_tolerance_mm:
+        if mark.in_pose_hole or mark.s_mm > bead.track.length_mm + bead.track.end_tolerance_mm:
             return GapReason.POSE_GAP
         if mark.index in bead.seen_in_window:
             return GapReason.OUT_OF_VIEW

@@ -6,6 +6,12 @@ pose stream since BEAD_START, not the planned path and not time x nominal speed 
 assumed 25 mm/s and 10 Hz): accelerations, corner slow-downs and stops move the marks with the
 tool, and a stop adds none.
 
+A hole in the pose stream (a stall of the controller or the PC) across a corner cuts it: the
+chord is shorter than the path, so the bead would come out short and its last marks never be
+made, neither a slice nor a gap. Across a hole the arc length is the nozzle's speed either side
+times the hole's time (the slower of the two: a robot slows into a stop and out of it), where
+that is longer than the chord; the marks inside such a hole have no known place.
+
 Poses are taken as path vertices only once the nozzle has moved `min_step_mm` from the last
 vertex: position noise at standstill would otherwise add length (0.003 mm of noise on 250 Hz
 samples at 5 mm/s is a 1 % error in arc length) and so marks. A mark's position and robot time
@@ -21,7 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-POSE_GAP_S = 0.02  # five ticks of a 250 Hz pose stream: longer before a bead's end is a gap
+POSE_GAP_S = 0.02  # five ticks of a 250 Hz pose stream: a longer silence is a hole in it
+SPEED_SPAN_S = 0.02  # the nozzle's speed before a hole: over this much of the path before it
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,6 +45,18 @@ class Mark:
     speed_mm_s: float  # tool speed then (from the vertex spacing)
     turn_deg: float = 0.0  # how much the path turns within `corner_reach_mm` either side: a
     # slice at a corner cuts the bead's corner blob, not a cross-section (flagged, not hidden)
+    in_pose_hole: bool = False  # on a stretch the pose stream missed where the path turned:
+    # where the nozzle was there is unknown (a `pose_gap`, never measured at a guessed place)
+
+
+@dataclass(frozen=True)
+class _Hole:
+    """A silence of the pose stream before vertex `vertex + 1`."""
+
+    vertex: int  # the last vertex before it
+    speed_before: float | None  # mm/s at the last pose before it
+    from_mm: np.ndarray  # where the last pose before it was
+    seconds: float  # from that pose to the first after it
 
 
 @dataclass(frozen=True)
@@ -79,6 +98,8 @@ class BeadTrack:
         self._next_index = 0  # the next mark to emit
         self._tip: tuple[float, np.ndarray] | None = None  # latest pose, maybe not a vertex
         self._end_short_mm = 0.0  # how far the nozzle may have gone past the last pose
+        self._hole: _Hole | None = None  # a hole not reckoned yet (the speed after unknown)
+        self._holes: list[tuple[float, float]] = []  # (s0, s1): arc length of no known place
         if start_position_mm is not None:
             self._place(start_robot_t, start_position_mm)
 
@@ -92,13 +113,51 @@ class BeadTrack:
         if self._t and robot_t <= self._tip[0]:  # type: ignore[index]
             return
         p = np.asarray(position_mm, dtype=np.float64)
+        before = self._tip
         self._tip = (robot_t, p)
         if not self._t:
             self._append(robot_t, p, 0.0)
             return
         step = float(np.linalg.norm(p - self._p[-1]))
-        if step >= self.min_step_mm:
-            self._append(robot_t, p, self._s[-1] + step)
+        if step < self.min_step_mm:
+            return
+        if self._hole is not None:  # this step's speed is the one after the pending hole
+            self._reckon_hole(step / (robot_t - self._t[-1]))
+        if before is not None and robot_t - before[0] > POSE_GAP_S:
+            self._hole = _Hole(len(self._t) - 1, self._speed_at(before[0]), before[1],
+                               robot_t - before[0])
+        self._append(robot_t, p, self._s[-1] + step)
+
+    def _speed_at(self, t: float) -> float | None:
+        """The nozzle's speed at the pose at `t` (the newest): over the last `SPEED_SPAN_S` of
+        vertices; 0 when it has made no vertex for that long (it stood); None: too few."""
+        if t - self._t[-1] > SPEED_SPAN_S:
+            return 0.0
+        j = min(bisect.bisect_left(self._t, self._t[-1] - SPEED_SPAN_S), len(self._t) - 2)
+        if j < 0:
+            return None
+        return (self._s[-1] - self._s[j]) / (self._t[-1] - self._t[j])
+
+    def _reckon_hole(self, speed_after: float | None) -> None:
+        """Settle the pending hole: if the nozzle, at the slower of its speeds either side for
+        the hole's time, went further than the chord across it, the path turned unseen there.
+        The arc length from the hole on grows by the difference, up to the chord's 41 % (one
+        turn of up to 90 degrees: also the bound when the robot stopped inside the hole, which
+        two speeds cannot see), and the hole is a stretch of no known place. A difference
+        within the speeds' noise (0.1 mm and 3 % of the chord) is a straight hole: its chord
+        is the path."""
+        hole, self._hole = self._hole, None
+        if hole is None or hole.speed_before is None or speed_after is None:
+            return
+        i = hole.vertex
+        chord = float(np.linalg.norm(self._p[i + 1] - hole.from_mm))
+        travel = min(hole.speed_before, speed_after) * hole.seconds
+        excess = min(travel, math.sqrt(2.0) * chord) - chord
+        if excess <= 0.1 + 0.03 * chord:
+            return
+        for k in range(i + 1, len(self._s)):
+            self._s[k] += excess
+        self._holes.append((self._s[i], self._s[i + 1]))
 
     def _place(self, robot_t: float, position_mm: np.ndarray) -> None:
         """A vertex the robot reported with an event (where the tool stood): taken whatever
@@ -106,8 +165,18 @@ class BeadTrack:
         p = np.asarray(position_mm, dtype=np.float64)
         while self._t and self._t[-1] >= robot_t:  # poses stamped at or after the event (the
             self._t.pop(), self._p.pop(), self._s.pop()  # reader ran ahead): the event rules
-        s = self._s[-1] + float(np.linalg.norm(p - self._p[-1])) if self._t else 0.0
-        self._append(robot_t, p, s)
+        if self._hole is not None and self._hole.vertex >= len(self._t) - 1:
+            self._hole = None  # the vertex after the hole was withdrawn: no hole left
+        if self._t:  # nor one whose far side was
+            self._holes = [h for h in self._holes if h[1] <= self._s[-1]]
+        if self._t:
+            step = float(np.linalg.norm(p - self._p[-1]))
+            dt = robot_t - self._t[-1]
+            if self._hole is not None:
+                self._reckon_hole(step / dt if dt > 0 else None)
+            self._append(robot_t, p, self._s[-1] + step)
+        else:
+            self._append(robot_t, p, 0.0)
         self._tip = (robot_t, p)
 
     def _append(self, t: float, p: np.ndarray, s: float) -> None:
@@ -131,7 +200,12 @@ class BeadTrack:
             self._place(robot_t, position_mm)
         elif self._tip is not None and self._t and self._tip[0] > self._t[-1]:
             t, p = self._tip
-            self._append(t, p, self._s[-1] + float(np.linalg.norm(p - self._p[-1])))
+            step = float(np.linalg.norm(p - self._p[-1]))
+            if self._hole is not None:
+                self._reckon_hole(step / (t - self._t[-1]))
+            self._append(t, p, self._s[-1] + step)
+        if self._hole is not None:  # nothing came after the hole to say the speed there
+            self._reckon_hole(None)
 
     def reckon_end(self, pose_gap_s: float = POSE_GAP_S) -> float:
         """Called once the ended bead's poses are all in (it closes): the mm the nozzle may
@@ -226,6 +300,8 @@ class BeadTrack:
         # true length can be a multiple of the spacing while the sampled one falls short.
         final_to = (self._ended_length_mm if self.ended
                     else self.length_mm - max(self.tangent_mm, self.corner_reach_mm))
+        if self._hole is not None:  # the arc length past a hole not yet reckoned may grow
+            final_to = min(final_to, self._s[self._hole.vertex])
         while True:
             s_mark = self._next_index * self.spacing_mm
             if s_mark > final_to + 1e-9:
@@ -234,8 +310,13 @@ class BeadTrack:
             dt = self._t[i + 1] - self._t[i]
             speed = (self._s[i + 1] - self._s[i]) / dt if dt > 0 else 0.0
             out.append(Mark(self.info.bead_id, self.info.layer, self._next_index, s_mark, p,
-                            self._direction(s_mark), t, speed, self._turn(s_mark)))
+                            self._direction(s_mark), t, speed, self._turn(s_mark),
+                            self.in_pose_hole(s_mark)))
             self._next_index += 1
+
+    def in_pose_hole(self, s_mm: float) -> bool:
+        """Whether arc length `s_mm` lies where a pose hole hid a turn of the path."""
+        return any(s0 < s_mm < s1 for s0, s1 in self._holes)
 
     def marks_total(self) -> int:
         """How many marks the bead has, once ended (0, spacing, ... up to its length)."""
