@@ -102,3 +102,23 @@ def test_a_flat_slice_whose_heights_differ_by_a_subnormal_number_is_measured_qui
         warnings.simplefilter("error")
         section = cross_section(x, z, 0.25)
     assert np.all(np.isfinite(section.h))
+
+
+def test_a_bead_on_the_layer_below_is_measured_from_sparse_quantised_points():
+    """CI (clog scenario, CONTROL_STALE): a layer-1 bead beside the layer-0 beads still bare,
+    whose valleys reach the plate 2 mm below its base. Its points were sparse (one or two to a
+    bin) and its depth quantised, so their scatter about the bin medians was exactly 0 and
+    the noise came from a line through those valleys: 2 mm, a segmentation threshold above
+    the bead, and 'the cross-section model did not converge' on slice after slice. These are
+    that slice's points (x across the bead, z above its base, in mm), from the clog run."""
+    from pathlib import Path
+
+    from cellctl.profiler.binning import cross_section
+
+    data = np.load(Path(__file__).parent / "data" / "layer1_sparse_slice.npz")
+    x, z = data["x_mm"], data["z_mm"]
+    section = cross_section(x, z, float(data["bin_width_mm"]), substrate_z=0.0)
+    assert 0.01 <= section.sigma < 0.2  # it was 1.98 mm
+    prof = profile_slice(np.column_stack([x, np.zeros_like(x), z]), substrate_z_mm=0.0)
+    assert prof.ok, prof.reason
+    assert abs(prof.width_mm - 6.0) < 0.4 and abs(prof.height_mm - 2.0) < 0.2

@@ -13,11 +13,13 @@ Written for few numpy calls: at 150 points each call costs more than its arithme
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 MAD_TO_SIGMA = 1.4826
+NOISE_FLOOR_MM = 0.01  # below any depth camera's noise of one point at a bead's distance
 
 
 @dataclass(slots=True)
@@ -104,8 +106,11 @@ def cross_section(
     slope, offset, sigma = _substrate_line(px, pz, wt)
     if substrate_z is not None:
         slope, offset = 0.0, float(substrate_z)
-        # no substrate to take the noise from: the points' scatter about their bin medians
-        sigma = sigma_w if sigma_w > 0 else sigma
+        # No substrate line to take the noise from (what lies lower is the layers below, with
+        # valleys between their beads: the line's scatter there read 2 mm, CONTROL_STALE in
+        # CI). Nor the scatter about the bin medians: in bins of one or two points, or of
+        # depth quantised coarser than its noise, over half of it is exactly 0.
+        sigma = _pair_noise(b, z)
     ph = pz - (slope * px + offset)
     h = z - (slope * x + offset)
     if substrate_z is not None:
@@ -113,6 +118,20 @@ def cross_section(
         np.maximum(h, 0.0, out=h)
     prof = Profile1D(x=px, h=ph, w=wt, bin_width=bin_width)
     return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep)
+
+
+def _pair_noise(b: np.ndarray, z: np.ndarray) -> float:
+    """Noise of one point from the differences between points that share a bin, taken in
+    the image's order (which knows nothing of z): a bin of two points is enough. Floored at
+    `NOISE_FLOOR_MM` (a depth quantised coarser than its noise makes most differences 0)."""
+    o = np.argsort(b, kind="stable")
+    bs, zs = b[o], z[o]
+    d = np.abs(np.diff(zs)[bs[1:] == bs[:-1]])
+    if d.size == 0:
+        return NOISE_FLOOR_MM
+    half = d.size // 2
+    d.partition(half)
+    return max(MAD_TO_SIGMA * float(d[half]) / math.sqrt(2.0), NOISE_FLOOR_MM)
 
 
 def rebin(cs: CrossSection, x: np.ndarray, bin_width: float) -> CrossSection:
