@@ -93,7 +93,8 @@ def stereo_params_for(camera: CameraSection) -> StereoParams:
     return StereoParams(baseline_mm=sensor_model_for(camera.model).shadow_baseline_mm,
                         block=fake.stereo_block, near_m=fake.stereo_near_m,
                         far_m=fake.stereo_far_m, depth_scale_m=camera.depth_units_m,
-                        texture_mm=fake.stereo_texture_mm, ir_noise=fake.stereo_ir_noise)
+                        texture_mm=fake.stereo_texture_mm, ir_noise=fake.stereo_ir_noise,
+                        subpixel=fake.stereo_subpixel)
 
 
 def frame_sensor_for(camera: CameraSection) -> FrameSensor:

@@ -18,6 +18,9 @@ from cellctl.sim.depth_render import write_frame_npz
 
 REF_CASES = benchmark_cases(4, seed=7)  # calibration beads
 HELD_CASES = benchmark_cases(6)  # others (the benchmark's first six)
+# through SGBM's own sub-pixel estimate: a camera with a systematic error for the calibration
+# to correct (refined below a pixel, 4 beads of mixed families leave it little to fit)
+SUBPIXEL = "sgbm"
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +30,10 @@ def frames(tmp_path_factory):
     (root / "ref").mkdir()
     (root / "held").mkdir()
     for i, case in enumerate(REF_CASES):
-        render_case(case).write(root / "ref" / f"bead{i:02}.npz")
+        render_case(case, subpixel=SUBPIXEL).write(root / "ref" / f"bead{i:02}.npz")
     for i, case in enumerate(HELD_CASES):
-        render_case(case).write(root / "held" / f"bead{i:02}.npz")
-    f = render_case(REF_CASES[0])
+        render_case(case, subpixel=SUBPIXEL).write(root / "held" / f"bead{i:02}.npz")
+    f = render_case(REF_CASES[0], subpixel=SUBPIXEL)
     write_frame_npz(root / "ref" / "blank.npz", np.zeros_like(f.depth), f.K, f.T_world_camera,
                     depth_scale=f.depth_scale_m, travel_dir=f.case.travel_dir)
     return root

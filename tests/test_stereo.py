@@ -30,17 +30,33 @@ def _plate() -> HeightMap:
     return HeightMap.empty((-110.0, 110.0), (-65.0, 65.0), 0.1)
 
 
+SGBM = StereoSensor(K, W, H, StereoParams(subpixel="sgbm"))
+
+
+def _plate_disparity_error(sensor: StereoSensor, z: float) -> np.ndarray:
+    """Disparity read minus true (px) over a plate at z, clear of the band no search reaches."""
+    depth = sensor.frame(_plate(), camera_looking_down(z), np.random.default_rng(1))
+    centre = depth[60:420, 200:800]
+    assert (centre > 0).mean() > 0.97
+    return FB / (centre[centre > 0] * 1e-4) - FB / z
+
+
 @pytest.mark.parametrize("z", [0.09, 0.11, 0.13])
 def test_a_flat_plate_reads_its_distance(z: float) -> None:
-    depth = SENSOR.frame(_plate(), camera_looking_down(z), np.random.default_rng(1))
-    centre = depth[60:420, 200:800]  # clear of the band no disparity search reaches
-    assert (centre > 0).mean() > 0.97
-    got = centre[centre > 0] * 1e-4
-    # SGBM's sub-pixel estimate locks towards whole pixels: within a quarter pixel of
-    # disparity (z^2 / (f B) per pixel), plus a depth unit
-    tol = 0.25 * z * z / FB + 1e-4
-    assert abs(float(np.median(got)) - z) <= tol
-    assert np.percentile(np.abs(got - z), 95) <= 2 * tol
+    """Refined below a pixel, a plate reads within 0.06 px mean and 0.1 px RMS of disparity
+    (Intel quotes 0.03-0.08 px RMS for a D4xx on a textured scene)."""
+    err = _plate_disparity_error(SENSOR, z)
+    assert abs(float(err.mean())) <= 0.06
+    assert float(np.sqrt(np.mean(err**2))) <= 0.1
+
+
+def test_sgbms_own_sub_pixel_estimate_locks_towards_whole_pixels() -> None:
+    """Why the refinement: SGBM's parabola reads a plate up to 0.2 px off, by an amount that
+    depends on the plate's fractional disparity (so no calibration can take it out)."""
+    means = [float(_plate_disparity_error(SGBM, z).mean()) for z in (0.09, 0.13)]
+    assert means[0] < -0.1 and means[1] > 0.1  # one reads far, the other near
+    refined = [float(_plate_disparity_error(SENSOR, z).mean()) for z in (0.09, 0.13)]
+    assert max(abs(m) for m in refined) < 0.5 * min(abs(m) for m in means)
 
 
 def test_the_band_no_search_reaches_is_invalid_on_the_left() -> None:
@@ -95,12 +111,16 @@ def test_the_config_switches_the_sensor() -> None:
     assert isinstance(_fake().sensor, ModelSensor)
     cam = _fake("camera.fake.sensor=stereo", "camera.fake.stereo_block=7")
     assert isinstance(cam.sensor, StereoSensor) and cam.sensor.params.block == 7
+    assert cam.sensor.params.subpixel == "refined"
+    assert _fake("camera.fake.sensor=stereo",
+                 "camera.fake.stereo_subpixel=sgbm").sensor.params.subpixel == "sgbm"
     assert cam.info.depth_scale_m == 1e-4
 
 
 @pytest.mark.parametrize(("override", "says"), [
     ("camera.fake.sensor=sgbm", "'model' or 'stereo'"),
     ("camera.fake.stereo_block=6", "5 or 7"),
+    ("camera.fake.stereo_subpixel=lk", "'refined' or 'sgbm'"),
     ("camera.fake.stereo_far_m=0.075", "must be above stereo_near_m"),
 ])
 def test_bad_stereo_settings_are_refused(override: str, says: str) -> None:
@@ -130,11 +150,13 @@ def test_the_render_worker_gives_the_threads_stereo_frame() -> None:
     b = _read(worker)
     valid_a, valid_b = a > 0, b > 0
     assert valid_a.mean() > 0.8
-    # the IR noise comes from another stream: the matcher disagrees at a few pixels only
+    # the IR noise comes from another stream: the matcher disagrees at a few pixels only,
+    # and the sub-pixel refinement by its noise (0.05-0.08 px, 1-2 depth units here)
     assert (valid_a != valid_b).mean() < 0.02
     both = valid_a & valid_b
-    diff = np.abs(a[both].astype(int) - b[both].astype(int))
-    assert np.median(diff) == 0 and (diff > 5).mean() < 0.01
+    diff = a[both].astype(int) - b[both].astype(int)
+    assert abs(float(diff.mean())) < 0.5 and np.median(np.abs(diff)) <= 2
+    assert (np.abs(diff) > 10).mean() < 0.01
     assert worker._worker is None
 
 

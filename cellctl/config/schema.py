@@ -104,6 +104,11 @@ class FakeCameraSection(_Section):
                                      "texture's feature size (what the matcher matches)")
     stereo_ir_noise: float = Field(2.0, ge=0.0, le=50.0, description="stereo: IR image noise, "
                                    "grey levels RMS (of 255)")
+    stereo_subpixel: Literal["refined", "sgbm"] = Field(
+        "refined", description="stereo: the disparity below a pixel. refined: one "
+        "Lucas-Kanade step on the matcher's block (0.05-0.08 px RMS on a plate, the D4xx's "
+        "quoted sub-pixel figure); sgbm: the matcher's own parabola, which locks towards whole "
+        "pixels (up to 0.2 px off, a different offset on every surface)")
 
     @model_validator(mode="after")
     def _stereo_range(self) -> FakeCameraSection:

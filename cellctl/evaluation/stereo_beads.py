@@ -96,14 +96,17 @@ class StereoBeadFrame:
 
 
 @lru_cache(maxsize=4)
-def _sensor(block: int, width: int, height: int) -> StereoSensor:
-    return StereoSensor(d405_intrinsics(width, height), width, height, StereoParams(block=block))
+def _sensor(block: int, width: int, height: int, subpixel: str) -> StereoSensor:
+    return StereoSensor(d405_intrinsics(width, height), width, height,
+                        StereoParams(block=block, subpixel=subpixel))
 
 
-def render_case(case: StereoBeadCase, image: tuple[int, int] = IMAGE) -> StereoBeadFrame:
-    """The stereo depth frame of `case` (deterministic in the case)."""
+def render_case(case: StereoBeadCase, image: tuple[int, int] = IMAGE, *,
+                subpixel: str = StereoParams.subpixel) -> StereoBeadFrame:
+    """The stereo depth frame of `case` (deterministic in the case); `subpixel`: the
+    matcher's sub-pixel estimate (cellctl.sim.stereo)."""
     width, height = image
-    sensor = _sensor(case.block, width, height)
+    sensor = _sensor(case.block, width, height, subpixel)
     rng = np.random.default_rng(case.seed)
     x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))  # a patch of the texture
     K = sensor.K

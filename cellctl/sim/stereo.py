@@ -6,9 +6,10 @@ does it: for the depth origin (the left imager, as librealsense reports a D4xx's
 and for the right imager `baseline_mm` along the camera's +x, the exact depth is ray cast
 (HeightMapRenderer), each view becomes an IR image of a world-fixed texture, shaded, with
 sensor noise (ir_image.py); the pair is rectified by construction (same K, a pure x
-translation), and cv2.StereoSGBM matches it. Its disparity d (1/16 px: the sub-pixel
-refinement, a parabola through the cost minimum) becomes depth z = f B / d aligned to the
-left imager, then uint16 in `depth_scale_m` units (0 = no match), as a RealSense delivers.
+translation), and cv2.StereoSGBM matches it. Its disparity d (1/16 px: a parabola through
+the cost minimum) is refined below a pixel (`subpixel`, below), becomes depth z = f B / d
+aligned to the left imager, then uint16 in `depth_scale_m` units (0 = no match), as a
+RealSense delivers.
 Nothing is blurred or shadowed by hand: edges smear across the matching window, slopes
 step with the sub-pixel estimate, and the left-right check leaves holes on the left of near
 edges where the right imager cannot see (and the band of the first minDisparity +
@@ -28,8 +29,15 @@ numDisparities the multiple of 16 reaching ceil(f B / near).
 Measured (benchmarks/stereo_camera.py, one core of this 2-core VM, 848x480): 92-102 ms a
 frame median (block 5 or 7): SGBM 49-59 ms, the two views 33-40 ms. The sensor model takes
 7 ms. That is 10-11 fps, not the camera's 90, so the model stays the fake camera's default.
-A flat plate reads within ~0.25 px of disparity: SGBM's sub-pixel estimate locks towards
-whole pixels, 0.2-0.5 mm at 9-14 cm (tests/test_stereo.py).
+Sub-pixel (`subpixel`): SGBM's parabola locks towards whole pixels. A flat plate reads up to
+0.2 px of disparity off, by its fractional disparity (0.2-0.5 mm at 9-14 cm, a different
+offset for every surface: no calibration can take it out). Intel quotes a D4xx's sub-pixel
+RMS as 0.03-0.08 px on a well-textured scene (librealsense issue 3904), so plain SGBM is
+harsher than the camera. `refined` (the default) takes one Lucas-Kanade step on the
+matcher's block: the right view is warped onto the left by SGBM's disparity, and the residual
+shift is the window's sum of gradient x difference over its sum of squared gradients. A
+plate then reads within 0.045 px mean and 0.05-0.08 px RMS (the camera's figure), for 6-8 ms
+more a frame; `sgbm` keeps the matcher's own estimate.
 """
 
 from __future__ import annotations
@@ -45,6 +53,8 @@ from cellctl.sim.heightmap_render import HeightMapRenderer
 from cellctl.sim.ir_image import IrRenderer, world_texture
 
 BLOCKS = (5, 7)
+SUBPIXEL = ("refined", "sgbm")
+_MAX_STEP_PX = 1.0  # a refinement step never moves a match further than this
 _BANK_PAD = 64
 _BANK_FRAMES = 3
 
@@ -61,10 +71,13 @@ class StereoParams:
     texture_mm: float = 0.4  # speckle feature size on the surface (FWHM)
     ir_noise: float = 2.0  # sensor noise of the IR images, grey levels RMS
     texture_seed: int = 0  # the world's texture (not the noise: that is the caller's rng)
+    subpixel: str = "refined"  # "refined": one gradient step below a pixel; "sgbm": SGBM's own
 
     def __post_init__(self) -> None:
         if self.block not in BLOCKS:
             raise ValueError(f"block must be one of {BLOCKS}; got {self.block}")
+        if self.subpixel not in SUBPIXEL:
+            raise ValueError(f"subpixel must be one of {SUBPIXEL}; got {self.subpixel!r}")
         if not 0 < self.near_m < self.far_m:
             raise ValueError(f"need 0 < near_m < far_m; got {self.near_m}, {self.far_m}")
         if not self.baseline_mm > 0:
@@ -146,16 +159,24 @@ class StereoSensor:
         """The uint16 depth frame (units of depth_scale_m, 0 = no match) of the left imager
         at T_world_camera (metres) looking at `hm`."""
         left, right = self.views(hm, T_world_camera, rng)
-        return self.depth_from_disparity(self.matcher.compute(left, right), out=out)
+        disparity16 = self.matcher.compute(left, right)
+        if self.params.subpixel == "sgbm":
+            return self.depth_from_disparity(disparity16, out=out)
+        return self.depth_from_disparity(disparity16, out=out, refine=(left, right))
 
-    def depth_from_disparity(self, disparity16: np.ndarray, *,
-                             out: np.ndarray | None = None) -> np.ndarray:
+    def depth_from_disparity(self, disparity16: np.ndarray, *, out: np.ndarray | None = None,
+                             refine: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """z = f B / d in depth units from SGBM's fixed-point disparity (16 d); 0 where it
-        found no match (it marks those below minDisparity)."""
+        found no match (it marks those below minDisparity). `refine`: the (left, right) IR
+        pair it came from, to refine d below a pixel first (`refine_disparity`)."""
         disp = self._disp
         np.copyto(disp, disparity16, casting="unsafe")
         cv2.compare(disp, 16.0 * self.min_disparity - 0.5, cv2.CMP_LT, dst=self._invalid)
         cv2.max(disp, 1.0, dst=disp)  # (no division by zero; masked below)
+        if refine is not None:
+            disp *= np.float32(1.0 / 16.0)
+            refine_disparity(refine[0], refine[1], disp, self.params.block, out=disp)
+            disp *= np.float32(16.0)
         scale = 16.0 * float(self.K[0, 0]) * 1e-3 * self.params.baseline_mm / self.depth_scale_m
         cv2.divide(scale, disp, dst=disp)
         cv2.threshold(disp, 65535.0, 0.0, cv2.THRESH_TOZERO_INV, dst=disp)  # beyond uint16
@@ -170,3 +191,34 @@ class StereoSensor:
         i = int(rng.integers(_BANK_FRAMES))
         y, x = (int(v) for v in rng.integers(0, _BANK_PAD + 1, size=2))
         return self._noise[i, y:y + self.height, x:x + self.width]
+
+
+def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarray, block: int,
+                     *, out: np.ndarray | None = None) -> np.ndarray:
+    """One Lucas-Kanade step on the disparity (float32 px, left image's pixels) over the
+    matcher's `block` window: the right view warped onto the left by the disparity, the
+    residual shift sum(g (R_w - L)) / sum(g^2), g the mean x gradient of L and R_w. Where the
+    window has no texture (no gradient) the disparity stays; a step is clipped to
+    +-`_MAX_STEP_PX` (a wrong match is not the refinement's to mend)."""
+    h, w = left.shape
+    L = left.astype(np.float32)
+    map_x = np.arange(w, dtype=np.float32)[None, :] - disparity_px
+    map_y = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    warped = cv2.remap(right.astype(np.float32), map_x, np.ascontiguousarray(map_y),
+                       cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    g = cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=3, scale=0.0625)
+    g += cv2.Sobel(warped, cv2.CV_32F, 1, 0, ksize=3, scale=0.0625)  # the mean of the two
+    warped -= L
+    warped *= g
+    num = cv2.boxFilter(warped, -1, (block, block), normalize=True)
+    g *= g
+    den = cv2.boxFilter(g, -1, (block, block), normalize=True)
+    cv2.max(den, 1e-3, dst=den)
+    step = cv2.divide(num, den)
+    np.clip(step, -_MAX_STEP_PX, _MAX_STEP_PX, out=step)
+    if out is None:
+        out = disparity_px.copy()
+    elif out is not disparity_px:
+        np.copyto(out, disparity_px)
+    out += step
+    return out
