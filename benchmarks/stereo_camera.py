@@ -4,7 +4,8 @@ profiler reads through it before any calibration.
 (a) ms per 848x480 D405 frame on one core (pinned, OpenCV on 1 thread), the scene of
 benchmarks/fake_camera_render.py (a 2-layer bead patch, the camera 120 mm above the top
 layer, straight down): today's model (ray cast + SensorModel.apply) and the stereo sensor
-(both views ray cast, IR images, StereoSGBM, disparity to depth) with matcher blocks 5 and 7;
+(both views ray cast, IR images, StereoSGBM, the sub-pixel refinement, disparity to depth)
+with matcher blocks 5 and 7;
 median and p90 of consecutive calls, with the stereo sensor's two halves (views, matcher).
 (b) held-out stereo frames (cellctl.evaluation.stereo_beads.benchmark_cases: parabolic,
 cosine and elliptical beads 5-10 mm wide, 2-4.5 mm high, 9-14 cm away, baseline across and
@@ -38,7 +39,7 @@ from cellctl.sim.depth_render import d405_intrinsics  # noqa: E402
 from cellctl.sim.heightmap import HeightMap  # noqa: E402
 from cellctl.sim.heightmap_render import HeightMapRenderer  # noqa: E402
 from cellctl.sim.sensor_model import sensor_model_for  # noqa: E402
-from cellctl.sim.stereo import StereoParams, StereoSensor  # noqa: E402
+from cellctl.sim.stereo import StereoParams, StereoSensor, refine_disparity  # noqa: E402
 
 W, H = 848, 480
 
@@ -67,9 +68,13 @@ def speed(model_calls: int, stereo_calls: int) -> dict[str, float]:
         left, right = (v.copy() for v in s.views(hm, T, rng))
         match = timings_us(lambda s=s, a=left, b=right: s.depth_from_disparity(
             s.matcher.compute(a, b), out=out), stereo_calls, warmup=2)
+        disp = s.matcher.compute(left, right).astype(np.float32) / 16.0
+        refine = timings_us(lambda a=left, b=right, d=disp, k=block: refine_disparity(
+            a, b, d, k), stereo_calls, warmup=2)
         whole = timings_us(lambda s=s: s.frame(hm, T, rng, out=out), stereo_calls, warmup=2)
         _dist(f"stereo block {block}: 2 views (render + IR)", views)
         _dist(f"stereo block {block}: SGBM + depth", match)
+        _dist(f"stereo block {block}: sub-pixel refinement", refine)
         medians[f"stereo {block}"] = _dist(f"stereo block {block}: whole frame", whole)
     return medians
 
