@@ -72,3 +72,40 @@ def test_a_bead_not_in_the_job_or_a_bad_step_is_refused(laid) -> None:
 
 def test_a_bead_with_nothing_laid_has_no_rows() -> None:
     assert laid_samples([job_bead(10, 0)], {10: BeadRecord()}) == []
+
+
+def test_the_laid_width_is_what_the_painted_pieces_cover_a_start_blobs_cap_included() -> None:
+    """CI's end slices: a 6.9 mm reading at s = 2.5 mm where the process's section was 6.0
+    mm. The scene paints a bead in pieces, each a capsule with rounded caps, so the blob at a
+    bead's start (8.5 mm: the flow came up while the tool waited) reaches over its first mm
+    with its cap. `footprint` gives what the painted surface covers: here checked against
+    the very raster deposit_bead paints."""
+    from cellctl.sim.heightmap import HeightMap, deposit_bead
+    from cellctl.sim.process import footprint
+
+    pieces = np.array([[0.0, 0.2, 8.5, 2.4], [0.2, 0.5, 6.6, 2.1]]
+                      + [[s, s + 0.3, 6.0, 2.0] for s in np.arange(0.5, 20.0, 0.3)])
+    hm = HeightMap.empty((-10.0, 10.0), (-10.0, 25.0), 0.05)
+    path = np.array([[0.0, 0.0], [0.0, 30.0]])
+    for s0, s1, w, h in pieces:
+        deposit_bead(hm, path, s0, s1, 0.0, w, h, "parabolic")
+    x = hm.origin_mm[0] + hm.resolution_mm * np.arange(hm.shape[1])
+    for s in (0.0, 1.0, 2.5, 3.5, 5.0, 10.0):
+        row = hm.heights_mm[int(round((s - hm.origin_mm[1]) / hm.resolution_mm))]
+        covered = x[row > 1e-6]
+        width, crest = footprint(pieces, np.array([s]))
+        assert width[0] == pytest.approx(covered[-1] - covered[0], abs=0.15), s
+        assert crest[0] == pytest.approx(row.max(), abs=0.02), s
+    width, _ = footprint(pieces, np.array([2.5, 10.0]))
+    assert width[0] > 6.5 and width[1] == pytest.approx(6.0)  # the cap, then the section
+
+
+def test_the_table_takes_the_painted_footprint_and_the_processs_area(laid) -> None:
+    rec = laid[10]
+    n = len(rec.s)
+    rec.painted = np.array([[0.0, 0.3, 8.0, 2.5]] + [
+        [s, s + 0.3, 6.0, 2.0] for s in np.arange(0.3, rec.s[n - 1], 0.3)])
+    rows = {r["s_mm"]: r for r in laid_samples([job_bead(10, 0)], {10: rec})}
+    assert rows[2.0]["width_mm"] > 6.5  # the blob's cap reaches here
+    assert rows[10.0]["width_mm"] == pytest.approx(6.0)
+    assert rows[10.0]["area_mm2"] == pytest.approx(float(np.interp(10.0, rec.s, rec.area)))

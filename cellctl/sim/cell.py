@@ -236,7 +236,8 @@ def worst_relative_width(traj: Trajectory, beads: dict[int, BeadRecord]) -> floa
 def end_slice_errors(traj: Trajectory, beads: dict[int, BeadRecord],
                      slices: list[dict[str, Any]]) -> np.ndarray:
     """Measured minus laid width of every slice reported ok within a bead width of either
-    end of what was laid: issue 14's "within 0.2 mm of the laid width there, or ok: false"."""
+    end of what was laid: issue 14's "within 0.2 mm of the laid width there, or ok: false".
+    Laid: what is there (`BeadRecord.footprint_at`), a start blob's cap included."""
     width = {b.id: b.width_mm for b in traj.beads}
     out = []
     for r in slices:
@@ -245,7 +246,7 @@ def end_slice_errors(traj: Trajectory, beads: dict[int, BeadRecord],
             continue
         s, w = float(r["s_mm"]), width[r["bead_id"]]
         if s <= w or s >= rec.s[-1] - w:
-            out.append(float(r["width_mm"]) - float(rec.width_at(np.array([s]))[0]))
+            out.append(float(r["width_mm"]) - float(rec.footprint_at(np.array([s]))[0][0]))
     return np.array(out)
 
 

@@ -330,6 +330,9 @@ async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings
             task.cancel()
         await asyncio.gather(robot_run, job_done, *peers, return_exceptions=True)
         status.enter("sending what was laid")
+        for bead_id, pieces in scene.painted().items():  # what the camera saw laid
+            if bead_id in process.beads:
+                process.beads[bead_id].painted = pieces
         ctl.send(("result", process.beads, watch.safe_while_laying_s))
     finally:
         status.enter("stopping the camera's stream")

@@ -4,7 +4,11 @@ Why: the measured slices are only worth what they agree with. In a simulated run
 known (the process simulator's `BeadRecord`s), so it is stored beside the slices: anyone can
 then compare measured and laid width at the same arc length, and the report draws both.
 One row every STEP_MM from each bead's start (s = 0) to its end (the last s the process laid),
-the end itself included.
+the end itself included. Width and height are of what is there (`BeadRecord.footprint_at`:
+the pieces the fake camera's scene painted, a start blob's rounded cap reaching over the first
+mm of its bead), the area the process's section: a slice is compared with the surface it
+sees, not with the section the flow laid at its s alone (CI: a 6.9 mm reading at s = 2.5 mm
+over a start blob, against a section of 6.0).
 """
 
 from __future__ import annotations
@@ -43,8 +47,8 @@ def laid_samples(beads: Iterable[Bead], laid: dict[int, BeadRecord],
         s = np.arange(0.0, end + 1e-9, step_mm)
         if end - s[-1] > 1e-6:
             s = np.append(s, end)
-        width, height, area = (np.interp(s, rec.s[:n], v[:n])
-                               for v in (rec.width, rec.height, rec.area))
+        width, height = rec.footprint_at(s)
+        area = np.interp(s, rec.s[:n], rec.area[:n])
         rows += [{"bead_id": bead_id, "layer": layers[bead_id], "s_mm": float(si),
                   "width_mm": float(w), "height_mm": float(h), "area_mm2": float(a)}
                  for si, w, h, a in zip(s, width, height, area, strict=True)]

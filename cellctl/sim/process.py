@@ -26,6 +26,7 @@ import numpy as np
 
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import Trajectory
+from cellctl.sim.beads import unit_section
 
 AREA_FACTOR = {"parabolic": 2.0 / 3.0, "cosine": 2.0 / math.pi, "elliptical": math.pi / 4.0}
 
@@ -57,6 +58,9 @@ class BeadRecord:
     width: list[float] = field(default_factory=list)
     height: list[float] = field(default_factory=list)
     setpoint: list[float] = field(default_factory=list)
+    # the pieces the fake camera's scene painted, (n, 4): s0, s1, width, height; None when no
+    # scene painted it (the in-process loop). Width and height above are the process's section
+    painted: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(getattr(self, k)) for k in
@@ -64,6 +68,15 @@ class BeadRecord:
 
     def width_at(self, s: np.ndarray) -> np.ndarray:
         return self._at(s, self.width)
+
+    def footprint_at(self, s: np.ndarray, shape: str = "parabolic"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Width and crest height of what is really there at arc length s: the union of the
+        painted pieces, each a capsule with rounded caps, so a start blob's cap reaches over
+        the first mm of the bead (`footprint`). Without painted pieces, the section."""
+        if self.painted is None or not len(self.painted):
+            return self.width_at(s), self.height_at(s)
+        return footprint(self.painted, s, shape)
 
     def height_at(self, s: np.ndarray) -> np.ndarray:
         return self._at(s, self.height)
@@ -75,6 +88,21 @@ class BeadRecord:
         if not n:
             return np.zeros_like(np.asarray(s, dtype=float))
         return np.interp(s, self.s[:n], values[:n])
+
+
+def footprint(pieces: np.ndarray, s: np.ndarray, shape: str = "parabolic"
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Width and crest height at arc lengths s of the union of capsule pieces (s0, s1, width,
+    height): a piece covers its own s0..s1 at its width, and beyond either end its rounded cap
+    (a disc of half its width) the chord there. Along the bead's arc length, so exact on a
+    straight bead; at a corner a cap reaches a little less far than this says."""
+    s = np.atleast_1d(np.asarray(s, dtype=float))
+    s0, s1, w, h = (pieces[:, i][None, :] for i in range(4))
+    r = 0.5 * w
+    d = np.maximum(np.maximum(s0 - s[:, None], s[:, None] - s1), 0.0)  # to the piece
+    half = np.sqrt(np.maximum(r * r - d * d, 0.0))
+    crest = h * unit_section(shape, d / np.where(r > 0, r, 1.0))
+    return 2.0 * half.max(axis=1), crest.max(axis=1)
 
 
 @dataclass

@@ -74,6 +74,8 @@ class _Laying:
     base_s: np.ndarray | None = None  # the surface under the path when the bead began,
     base_z: np.ndarray | None = None  # sampled along it: what the bead is laid on
     across: np.ndarray | None = None  # (len(base_s), len(ACROSS_MM)): the surface across it
+    painted: list[tuple[float, float, float, float]] | None = None  # (s0, s1, width, height)
+    # of every piece as painted (a rounded-cap capsule each): what was really laid
 
 
 class TrajectoryScene:
@@ -120,8 +122,12 @@ class TrajectoryScene:
                 base = float(laying.base_z[i])
                 w, h = _at(laying.width, sc), _at(laying.height, sc)
                 k = overlap_scale(laying.across[i] - base, ACROSS_MM, w, h)
-                deposit_bead(self.height_map, laying.path_xy, laying.done_mm, s1, base,
-                             w * math.sqrt(k), h * math.sqrt(k), self.shape)
+                w, h = w * math.sqrt(k), h * math.sqrt(k)
+                deposit_bead(self.height_map, laying.path_xy, laying.done_mm, s1, base, w, h,
+                             self.shape)
+                if laying.painted is None:
+                    laying.painted = []
+                laying.painted.append((laying.done_mm, s1, w, h))
                 laying.done_mm = s1
 
     def _sample_base(self, laying: _Laying) -> None:
@@ -145,6 +151,11 @@ class TrajectoryScene:
         ys = y[:, None] + ny[:, None] * ACROSS_MM[None, :]
         across = self.height_map.z_at(xs.ravel(), ys.ravel()).reshape(xs.shape)
         laying.across = np.where(np.isfinite(across), across, laying.base_z[:, None])
+
+    def painted(self) -> dict[int, np.ndarray]:
+        """Per bead painted so far, its pieces as (n, 4): s0, s1, width, height (mm)."""
+        return {b.bead.id: np.array(b.painted, dtype=float).reshape(-1, 4)
+                for b in self._beads if b.painted}
 
     def base_at(self, bead_id: int, s_mm: np.ndarray) -> np.ndarray:
         """The surface a bead was laid on, along its arc length (NaN before it began)."""
