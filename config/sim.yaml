@@ -64,6 +64,7 @@ camera:
     stereo_far_m: 0.20
     stereo_texture_mm: 0.4    # stereo: surface texture feature size
     stereo_ir_noise: 2.0      # stereo: IR image noise, grey levels RMS
+    stereo_subpixel: refined  # stereo: below a pixel: refined (one Lucas-Kanade step) or sgbm (the matcher's own)
   realsense:            # camera.driver: realsense only (docs/realsense.md)
     serial: null
     visual_preset: null
