@@ -35,6 +35,7 @@ from cellctl.link.protocol import (
     RobotHeartbeat,
     Welcome,
     next_seq,
+    split_robot_time,
 )
 
 FAULTS = ("drop", "stall", "garbage", "out-of-order", "duplicate", "clock-jump", "flood",
@@ -257,8 +258,7 @@ class _Session:
 
     def _stamp(self, pc_t: float) -> tuple[int, int, float]:
         t = self.robot.robot_time(pc_t)
-        s = int(t)
-        return s, min(int(round((t - s) * 1e6)), 999_999), t
+        return (*split_robot_time(t), t)
 
     def _event_message(self, ev: MotionEvent, t_s: int, t_us: int) -> Message:
         n = self.event_no

@@ -523,3 +523,14 @@ def test_doc_states_the_limits_and_codes() -> None:
     for fact in (f"version {PROTOCOL_VERSION}", f"{MAX_FRAME} bytes", f"{MAX_TEXT} bytes",
                  f"port {link.DEFAULT_PORT}", *(f"`{c}`" for c in link.ERROR_CODES)):
         assert fact in text, fact
+
+
+@pytest.mark.parametrize(("t", "wire"), [
+    (12.0, (12, 0)), (12.5, (12, 500_000)), (12.9999996, (12, 999_999)), (0.0000004, (0, 0)),
+])
+def test_robot_time_splits_into_the_wires_seconds_and_microseconds(t: float, wire) -> None:
+    """A fraction that rounds up to a whole second stays in its second (999999 us): the
+    simulated loop's twin wrapped it to 0 us, a message stamped a second in the past."""
+    from cellctl.link.protocol import split_robot_time
+
+    assert split_robot_time(t) == wire

@@ -221,6 +221,14 @@ class Message:
         """Cross-field rules; raise bad_field."""
 
 
+def split_robot_time(t: float) -> tuple[int, int]:
+    """Robot time in seconds as the wire's (t_s, t_us), t_us in 0..999999. A fraction that
+    rounds up to a whole second is 999999 us (1 us early), never 0 us of the same second:
+    that would stamp the message a second in the past."""
+    s = math.floor(t)
+    return int(s), min(int(round((t - s) * 1e6)), 999_999)
+
+
 class _Timed:
     """Messages stamped with robot time (t_s, t_us)."""
 

@@ -36,7 +36,7 @@ from cellctl.control.slices import (  # noqa: F401  (re-exported for callers)
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import MotionEvent, Trajectory
 from cellctl.link.pose_buffer import PoseSample
-from cellctl.link.protocol import Message
+from cellctl.link.protocol import Message, split_robot_time
 from cellctl.link.server import pose_state
 from cellctl.sim.capture_sim import camera_info_for
 from cellctl.sim.process import AREA_FACTOR, ProcessSim
@@ -62,7 +62,7 @@ def _message(traj: Trajectory, ev: MotionEvent, robot_t: float, number: int) -> 
     """The event as the daemon gets it (JOB_START is the link's business, not the pipeline's)."""
     if ev.kind == "job_start":
         return None
-    t_s, t_us = int(robot_t), int(round((robot_t - int(robot_t)) * 1e6)) % 1_000_000
+    t_s, t_us = split_robot_time(robot_t)
     return traj.event_message(ev, t_s, t_us, number)
 
 
