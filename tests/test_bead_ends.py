@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cellctl.capture.bead_ends import UNIFORM_MM, halves, near_end, past_end, uniform_reason
+from cellctl.capture.bead_ends import (
+    UNIFORM_MM,
+    beside_reason,
+    halves,
+    near_end,
+    past_end,
+    uniform_reason,
+)
 from cellctl.profiler.frame import SliceGeometry
 from cellctl.profiler.result import SliceProfile, failed
 
@@ -49,3 +56,21 @@ def test_halves_that_disagree_are_no_section() -> None:
     assert why is not None and why.startswith("bead end: the section changes along the slice")
     why = uniform_reason("start", _ok(6.0), failed("no bead", method="fit"))
     assert why is not None and "start cap" in why and "no bead" in why
+
+
+def _edges(left: float, right: float) -> SliceProfile:
+    return SliceProfile(ok=True, width_mm=right - left, height_mm=2.0, left_edge_mm=left,
+                        right_edge_mm=right)
+
+
+def test_a_start_run_together_with_the_bead_besides_end_is_not_this_beads_section() -> None:
+    """CI, flow-drift: at s = 2.5 mm a start read 8.37 mm (centre +0.24) where it laid 6.95:
+    the bead 7 mm beside it had ended in an 8.65 mm blob, and the two ran together."""
+    merged = _edges(0.24 - 4.18, 0.24 + 4.18)
+    why = beside_reason("start", merged, 7.0)
+    assert why is not None and why.startswith("bead start: the section reaches 0.92 mm past")
+    assert beside_reason("start", _edges(-3.0, 4.4), -7.0) is None  # wide away from it
+    assert "past the midline" in beside_reason("end", _edges(-4.0, 2.9), -7.0)
+    assert beside_reason("start", _edges(-3.4, 3.4), 7.0) is None  # its own, however wide
+    assert beside_reason("start", merged, None) is None  # no bead beside
+    assert beside_reason("start", failed("no bead", method="fit"), 7.0) is None

@@ -17,6 +17,12 @@ So near an end:
    when the halves disagree by more than `UNIFORM_MM` in width (or one of them fails), the
    section is not uniform along the slice and the slice comes back `ok: false` with a reason
    naming the end (`uniform_reason`). A uniform one is the section that is there.
+3. a slice within a bead width of an end whose section reaches past the midline to the bead
+   beside it (`beside_reason`) is `ok: false`: where a serpentine turns, this bead's end
+   and the blob at the other's end (or its own blob and the other's end) have run together,
+   and the width is of both (flow-drift: 8.4 mm read at s = 2.5 mm where this bead laid
+   6.95, the bead beside ending in an 8.65 mm blob 7 mm away; its halves agreed, both
+   merged).
 Away from the ends nothing changes (and nothing extra is computed: the halves cost two more
 profiles, paid only within a bead width of an end).
 """
@@ -82,3 +88,19 @@ def uniform_reason(end: str, first: SliceProfile, second: SliceProfile) -> str |
                 f"{second.width_mm:.2f} mm wide over its halves, allowed {UNIFORM_MM:g} mm); "
                 f"the {end}'s blob or cap, not one section")
     return None
+
+
+def beside_reason(end: str, profile: SliceProfile, neighbour_mm: float | None) -> str | None:
+    """None unless the section's edge on the neighbour's side (`neighbour_mm`: the bead
+    beside, across the slice) lies past the midline between the two paths: then it is not
+    this bead's section alone."""
+    if neighbour_mm is None or not profile.ok or profile.left_edge_mm is None \
+            or profile.right_edge_mm is None:
+        return None
+    edge = float(profile.right_edge_mm) if neighbour_mm > 0 else -float(profile.left_edge_mm)
+    midline = 0.5 * abs(neighbour_mm)
+    if edge <= midline:
+        return None
+    return (f"bead {end}: the section reaches {edge - midline:.2f} mm past the midline to the "
+            f"bead beside it ({abs(neighbour_mm):.1f} mm away): the two have run together "
+            f"here (a blob at an end), not this bead's section alone")

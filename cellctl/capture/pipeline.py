@@ -16,7 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from cellctl.capture.bead_ends import halves, near_end, past_end, uniform_reason
+from cellctl.capture.bead_ends import (
+    beside_reason,
+    halves,
+    near_end,
+    past_end,
+    uniform_reason,
+)
 from cellctl.capture.layer_tops import LayerTops
 from cellctl.capture.mount import CameraMount
 from cellctl.capture.nearest import NearestPoints
@@ -166,8 +172,9 @@ class CapturePipeline:
             prof = failed(cap_reason, method=self.settings.profiler.method)
         else:
             prof = measure(geometry, None if end else state.previous)
-            if end and prof.ok:  # one section along the slice, or none
-                why = uniform_reason(end, *(measure(h, None) for h in halves(geometry)))
+            if end and prof.ok:  # one section along the slice, or none; this bead's only
+                why = (beside_reason(end, prof, hint)
+                       or uniform_reason(end, *(measure(h, None) for h in halves(geometry))))
                 if why is not None:
                     prof = failed(why, method=prof.method, n_points=prof.n_points, y_mm=prof.y_mm)
         if state.shape is None and self.settings.profiler.method == "fit" and not end:
