@@ -255,3 +255,34 @@ def test_a_pose_hole_on_a_straight_is_its_chord_and_a_stop_inside_one_invents_no
     feed(track, t2[~stop], pos[~stop])
     track.end(float(t2[-1]), pos[-1])
     assert 50.0 <= track.length_mm < 50.7 and track.marks_total() == 21
+
+
+def test_across_a_pose_hole_at_a_blended_corner_the_length_is_within_half_a_millimetre() -> None:
+    """What the reckoning costs: the fake IRC5's 90-degree corner blended off 0.4 mm (the
+    recording test's bead, 59.56 mm), its speed dipping to 32 of 40 mm/s there; holes of
+    0.05-0.45 s anywhere over the corner. The chord alone lost up to 3.6 mm (whole marks);
+    the slower speed either side times the hole overshoots by the corner's slow-down."""
+    from cellctl.link.jobs import Job
+    from cellctl.link.motion import plan_job
+
+    traj = plan_job(Job.model_validate({
+        "name": "short", "speed_mm_s": 40, "acceleration_mm_s2": 1000, "width_mm": 6.0,
+        "layers": [{"height_mm": 2.0, "beads": [{"id": 1, "points": [[0, 0], [40, 0],
+                                                                     [40, 20]]}]}]}))
+    times, s = traj.bead_samples(0)
+    t0, t1 = float(times[0]), float(times[-1])
+    t = np.arange(t0, t1, 0.004)
+    pos = np.array([traj.position_at(ti) for ti in t])
+    corner = float(np.interp(40.0, s, times))
+    errors, chord_errors = [], []
+    for hole_s in (0.05, 0.1, 0.2, 0.3, 0.45):
+        for before in np.linspace(0.1, 0.9, 5) * hole_s:
+            keep = (t < corner - before) | (t > corner - before + hole_s)
+            track = BeadTrack(INFO, t0, 2.5, start_position_mm=pos[0])
+            feed(track, t[keep], pos[keep])
+            track.end(t1, traj.position_at(t1))
+            errors.append(track.length_mm - float(s[-1]))
+            chord = float(np.sum(np.linalg.norm(np.diff(pos[keep][:, :2], axis=0), axis=1)))
+            chord_errors.append(chord - float(s[-1]))
+    assert -0.3 < min(errors) and max(errors) < 0.5, (min(errors), max(errors))
+    assert min(chord_errors) < -3.0  # what the chord alone gave
