@@ -3,6 +3,8 @@ must say, the sd_notify client against a real datagram socket, and install.sh's 
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import re
 import shutil
@@ -15,7 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from structlog.testing import capture_logs
+import structlog
+import structlog.testing
 
 from cellctl.config import load_settings
 from cellctl.service.notify import SystemdNotifier
@@ -28,6 +31,22 @@ MAX_EXPOSURE = 2.0  # systemd-analyze's "OK" band
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not installed "
                                    "(apt-get install systemd) ; the unit is not checked")
+
+
+@contextlib.contextmanager
+def every_log():
+    """structlog's capture_logs, whatever level an earlier test in this worker configured:
+    capture_logs swaps the processors but keeps the level filter, so after a test that ran
+    with logging.level=error a warning never reached it (stress-ci: which tests shared a
+    worker decided whether test_a_full_queue_never_blocks saw its notify_send_failed)."""
+    old = structlog.get_config()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG))
+    try:
+        with structlog.testing.capture_logs() as logs:
+            yield logs
+    finally:
+        structlog.configure(**old)
+
 
 
 def unit_entries(text: str) -> dict[str, list[tuple[str, str]]]:
@@ -294,7 +313,7 @@ def test_environ_can_be_passed(tmp_path: Path, clean_env: pytest.MonkeyPatch) ->
 
 def test_socket_gone_mid_run_never_raises(receiver: tuple[socket.socket, Path]) -> None:
     sock, path = receiver
-    with capture_logs() as logs, SystemdNotifier() as n:
+    with every_log() as logs, SystemdNotifier() as n:
         assert n.ready()
         assert sock.recv(4096) == b"READY=1"
         sock.close()
@@ -319,7 +338,7 @@ def test_socket_gone_mid_run_never_raises(receiver: tuple[socket.socket, Path]) 
 def test_a_full_queue_never_blocks(receiver: tuple[socket.socket, Path]) -> None:
     """systemd not reading (busy): the control loop's ping is dropped, not waited for."""
     sock, _ = receiver
-    with capture_logs() as logs, SystemdNotifier() as n:
+    with every_log() as logs, SystemdNotifier() as n:
         results = [n.watchdog() for _ in range(5000)]
     assert results[0] and not all(results)
     assert len(pending(sock)) == results.count(True)
