@@ -65,7 +65,13 @@ def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) 
         assert len(got) == len(set(got))
     assert len(slices) >= 38, gaps  # a lost frame may leave a gap, never a silent hole
     ok = [r for r in slices if r["ok"]]
-    assert len(ok) >= 0.9 * len(slices)
+    # a slice fails only for a cause: within a bead width of an end, where the caps and the
+    # blobs are (capture/bead_ends.py; 4 of 41 by design, 5-6 under stress-ci: a counted
+    # mark past a reckoned pose hole, an end whose halves differ), and it says so
+    for r in slices:
+        if not r["ok"]:
+            assert r["reason"].startswith(("bead start:", "bead end:")), r
+    assert len(ok) >= len(slices) - 8
     straight = [r for r in ok if r["turn_deg"] < 10.0]
     assert len(straight) >= len(ok) - 4  # the slices at the corner are flagged
     for r in straight:  # the fake camera's bead through the real profiler
