@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,8 +74,8 @@ class _Laying:
     base_s: np.ndarray | None = None  # the surface under the path when the bead began,
     base_z: np.ndarray | None = None  # sampled along it: what the bead is laid on
     across: np.ndarray | None = None  # (len(base_s), len(ACROSS_MM)): the surface across it
-    painted: list[tuple[float, float, float, float]] | None = None  # (s0, s1, width, height)
-    # of every piece as painted (a rounded-cap capsule each): what was really laid
+    painted: list[tuple[float, float, float, float]] = field(default_factory=list)  # (s0,
+    # s1, width, height) of every piece as painted (a rounded-cap capsule each): what was laid
 
 
 class TrajectoryScene:
@@ -125,8 +125,6 @@ class TrajectoryScene:
                 w, h = w * math.sqrt(k), h * math.sqrt(k)
                 deposit_bead(self.height_map, laying.path_xy, laying.done_mm, s1, base, w, h,
                              self.shape)
-                if laying.painted is None:
-                    laying.painted = []
                 laying.painted.append((laying.done_mm, s1, w, h))
                 laying.done_mm = s1
 

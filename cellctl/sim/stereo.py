@@ -159,10 +159,9 @@ class StereoSensor:
         """The uint16 depth frame (units of depth_scale_m, 0 = no match) of the left imager
         at T_world_camera (metres) looking at `hm`."""
         left, right = self.views(hm, T_world_camera, rng)
-        disparity16 = self.matcher.compute(left, right)
-        if self.params.subpixel == "sgbm":
-            return self.depth_from_disparity(disparity16, out=out)
-        return self.depth_from_disparity(disparity16, out=out, refine=(left, right))
+        refine = (left, right) if self.params.subpixel == "refined" else None
+        return self.depth_from_disparity(self.matcher.compute(left, right), out=out,
+                                         refine=refine)
 
     def depth_from_disparity(self, disparity16: np.ndarray, *, out: np.ndarray | None = None,
                              refine: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
