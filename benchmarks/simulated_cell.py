@@ -9,7 +9,9 @@ are scored beside them (issue 14): start / end = mean |laid width - target| over
 first / last bead width, caps included; "worst bead %" = the largest |laid - target| / target
 in the scored window, any bead (issue 14: <= 10 % for nominal and speed-ramp); "end slices" =
 the ok slices within a bead width of an end off the laid width by more than 0.2 mm (issue 14:
-none), of how many, and the largest such difference.
+none), of how many, and the largest such difference; the nominal job is run a second time
+with the model camera calibrated as a user would (config/sim-model-cal.yaml), and its end
+slices are the ones checked.
 Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
 """
 
@@ -21,14 +23,18 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
 
 import numpy as np  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
 from cellctl.config import load_settings  # noqa: E402
+from cellctl.config.loader import default_config_path  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.sim.cell import SCENARIOS, simulate  # noqa: E402
 
+CALIBRATION = ROOT / "config" / "sim-model-cal.yaml"
+CALIBRATED = "nominal (calibrated: config/sim-model-cal.yaml)"
 MARKS = 210  # the cell job: 10 beads of 50 mm, a mark every 2.5 mm (speed-ramp has its own job)
 
 
@@ -58,6 +64,11 @@ def main() -> int:
             label = name if closed else f"{name} (open loop)"
             results[label] = r
             print(_row(label, r.summary()), flush=True)
+        # the model camera calibrated as a user would (config/sim-model-cal.yaml: issue 13)
+        settings = load_settings([default_config_path(), CALIBRATION], ["logging.level=error"])
+        r = asyncio.run(simulate(settings, "nominal", db_path=Path(tmp) / "nominal-cal.sqlite"))
+        results[CALIBRATED] = r
+        print(_row(CALIBRATED, r.summary()), flush=True)
     nominal = results["nominal"]
     check("2-layer, 10-bead job <= 60 s", nominal.wall_s <= 60.0,
           f"{nominal.wall_s:.1f} s for a {MARKS}-mark job")
@@ -68,6 +79,9 @@ def main() -> int:
         worst = results[name].width_worst_relative
         check(f"{name}: every bead laid within +-10 % from 0.5 w to 0.5 w",
               worst <= 0.10, f"worst {100 * worst:.1f} %")
+    # the end slices against what was laid there, through a calibrated camera: an uncalibrated
+    # one's bias (the model camera reads a bead's foot wide) is issue 13's, not the ends'
+    for name in (CALIBRATED, "speed-ramp"):
         ends = results[name].end_slice_errors_mm
         off = int(np.sum(np.abs(ends) > 0.2))
         check(f"{name}: end slices within 0.2 mm of laid, or ok: false", off == 0,

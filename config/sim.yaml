@@ -32,6 +32,7 @@ profiler:
       gain: 1.0
       across_mm: 0.0
       distance_mm: 0.0
+    smear_px: 2.5     # px the camera smears depth across a step; a later layer's fit skips the flank that close to a gap below
 
 camera:
   driver: fake          # fake (the simulated camera) | realsense (needs pip install 'cellctl[realsense]')

@@ -8,6 +8,9 @@ register map and comms watchdog (devices/fake_valve.py), until Ctrl-C.
 
 `cellctl fake dispenser --pty`: a Nordson EFD Ultimus V on a pseudo-terminal, answering with
 the dispenser's RS-232 framing (devices/fake_ultimus.py); it prints the pty's path.
+
+`cellctl fake reference-beads --out DIR`: reference beads through the simulated camera, with
+their sizes as laid, for `cellctl calibrate beads` (commands/fake_reference.py).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import json
 import sys
 
 from cellctl.commands.fake_dispenser import register_dispenser
+from cellctl.commands.fake_reference import register_reference
 from cellctl.config import ConfigError, Settings
 from cellctl.link.jobs import load_job
 from cellctl.link.motion import plan_job
@@ -55,6 +59,7 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
                    "exception:code=2,after=10 or delay:delay_s=0.05")
     v.set_defaults(handler=run_valve)
     register_dispenser(kinds, parent)
+    register_reference(kinds, parent)
 
 
 VALVE_DESCRIPTION = ("A fake valve that is a real Modbus TCP server, with the register map of the "

@@ -20,6 +20,8 @@ import numpy as np
 
 MAD_TO_SIGMA = 1.4826
 NOISE_FLOOR_MM = 0.01  # below any depth camera's noise of one point at a bead's distance
+# a point this far (or four noise sigmas) below a held substrate is a drop, not noise
+DROP_MM = 0.3
 
 
 @dataclass(slots=True)
@@ -43,6 +45,9 @@ class CrossSection:
     sigma: float  # depth noise of one point, from the substrate bins' scatter
     h: np.ndarray  # per-point height above the substrate
     keep: np.ndarray  # per-point: survived the wild-point screen
+    # per point, with a held substrate: lower than it by more than the noise (a gap between
+    # the beads below: a drop the camera smears across, drop_guard.py); else None
+    low: np.ndarray | None = None
 
 
 def cross_section(
@@ -113,11 +118,14 @@ def cross_section(
         sigma = _pair_noise(b, z)
     ph = pz - (slope * px + offset)
     h = z - (slope * x + offset)
+    low = None
     if substrate_z is not None:
+        low = h < -max(DROP_MM, 4.0 * sigma)
         np.maximum(ph, 0.0, out=ph)
         np.maximum(h, 0.0, out=h)
     prof = Profile1D(x=px, h=ph, w=wt, bin_width=bin_width)
-    return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep)
+    return CrossSection(profile=prof, slope=slope, offset=offset, sigma=sigma, h=h, keep=keep,
+                        low=low)
 
 
 def _pair_noise(b: np.ndarray, z: np.ndarray) -> float:
@@ -147,7 +155,7 @@ def rebin(cs: CrossSection, x: np.ndarray, bin_width: float) -> CrossSection:
     wt = wt[ok]
     prof = Profile1D(x=sx[ok] / wt, h=sh[ok] / wt, w=wt, bin_width=bin_width)
     return CrossSection(profile=prof, slope=cs.slope, offset=cs.offset, sigma=cs.sigma, h=cs.h,
-                        keep=keep)
+                        keep=keep, low=cs.low)
 
 
 def _substrate_line(

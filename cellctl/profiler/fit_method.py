@@ -9,6 +9,7 @@ import numpy as np
 
 from cellctl.profiler.axis import axis_slope
 from cellctl.profiler.binning import CrossSection, cross_section, rebin
+from cellctl.profiler.drop_guard import guarded_weights
 from cellctl.profiler.fill import fill_fields
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile, failed
@@ -31,6 +32,7 @@ def profile_fit(
     neighbour_hint: float | None,
     y_mm: float,
     substrate_z_mm: float | None = None,
+    drop_guard_mm: float = 0.0,
 ) -> SliceProfile:
     n_points = int(x.size)
 
@@ -68,7 +70,8 @@ def profile_fit(
     warm = None
     if previous is not None and previous.ok and previous.left_edge_mm is not None:
         warm = (previous.left_edge_mm, previous.right_edge_mm)
-    fit, families = _fit_cross_section(prof.x, prof.h, prof.w, seg, cs.sigma, shape,
+    weights = guarded_weights(cs, xs, drop_guard_mm)  # drop_guard.py: a smeared flank out
+    fit, families = _fit_cross_section(prof.x, prof.h, weights, seg, cs.sigma, shape,
                                        4.0 * bin_width, warm)
     if fit is None:
         return fail("the cross-section model did not converge on this slice")

@@ -301,7 +301,8 @@ def profile_frame(
     width and height for how the camera sees this slice (cellctl.profiler.sensor)."""
     sensor = params.sensor
     T = T_world_camera
-    if not sensor.identity:  # the correction needs the slice's geometry: derive it once here
+    guarded = substrate_z_mm is not None and sensor.smear_px > 0
+    if not sensor.identity or guarded:  # both need the slice's geometry: derive it once here
         if plane_correction is not None:
             T = np.asarray(plane_correction, dtype=np.float64) @ np.asarray(T, np.float64)
             plane_correction = None
@@ -319,8 +320,11 @@ def profile_frame(
     points, y_mm = got
     # profile_slice pivots its de-yaw on y_mm, so the points' y must share its origin.
     points[:, 1] += y_mm
+    view = view_of(T, geometry.along, geometry.origin) if geometry is not None else None
+    guard = sensor.guard_mm(K, view.distance_mm) if guarded and view is not None else 0.0
     prof = profile_slice(points, params, shape=shape, previous=previous, y_mm=y_mm,
-                         neighbour_hint_mm=neighbour_hint_mm, substrate_z_mm=substrate_z_mm)
+                         neighbour_hint_mm=neighbour_hint_mm, substrate_z_mm=substrate_z_mm,
+                         drop_guard_mm=guard)
     if sensor.identity or not prof.ok:
         return prof
-    return correct(prof, sensor, view_of(T, geometry.along, geometry.origin))
+    return correct(prof, sensor, view)

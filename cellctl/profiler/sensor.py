@@ -51,16 +51,28 @@ class SensorTerms(BaseModel):
 
 
 class SensorParams(BaseModel):
-    """`profiler.sensor`: the depth camera's correction of a frame slice (default: none)."""
+    """`profiler.sensor`: the depth camera's correction of a frame slice (default: none), and
+    how far it smears depth across a step (the smear guard, drop_guard.py)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     width: SensorTerms = SensorTerms()
     height: SensorTerms = SensorTerms()
+    smear_px: float = Field(
+        2.5, ge=0.0, le=20.0,
+        description="how far the camera smears depth across a step, in pixels (a matcher's "
+        "half window, flying pixels): on a later layer the fit leaves the flank that close to "
+        "a drop below the layer it stands on out (drop_guard.py); 0: off")
 
     @property
     def identity(self) -> bool:
+        """No correction of the sizes (the smear guard is not a correction: it chooses data)."""
         return self.width.identity and self.height.identity
+
+    def guard_mm(self, K: np.ndarray, distance_mm: float) -> float:
+        """The smear at a slice `distance_mm` along the optical axis: smear_px pixels there."""
+        f = float(K[0, 0])
+        return self.smear_px * distance_mm / f if f > 0 and distance_mm > 0 else 0.0
 
 
 @dataclass(frozen=True, slots=True)

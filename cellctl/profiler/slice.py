@@ -29,6 +29,7 @@ def profile_slice(
     neighbour_hint_mm: float | None = None,
     y_mm: float | None = None,
     substrate_z_mm: float | None = None,
+    drop_guard_mm: float = 0.0,
 ) -> SliceProfile:
     """Measure the bead in an (N, 3) array of points in the bead frame, in millimetres.
 
@@ -37,8 +38,9 @@ def profile_slice(
     the same bead, only warm-starts the fit (beads change slowly over 2.5 mm); the result does
     not depend on it beyond the solver's tolerance. `substrate_z_mm` fixes the surface the
     bead stands on (a bead on the layer below: `fit` only); by default it is the lower
-    envelope of the slice. Never raises on data: a slice without a measurable bead comes back
-    with ok=False and a reason.
+    envelope of the slice. `drop_guard_mm`: how far the camera smears depth across a drop
+    below that substrate; the fit leaves the flank that close out (drop_guard.py). Never
+    raises on data: a slice without a measurable bead comes back with ok=False and a reason.
     """
     method = params.method
     pts = np.asarray(points_mm, dtype=np.float64)
@@ -70,4 +72,4 @@ def profile_slice(
     extent = (lo[0], hi[0], lo[1], hi[1])
     return profile_fit(x, y, z, params, shape=shape, previous=previous, extent=extent,
                        expected_centre=expected_centre_mm, neighbour_hint=neighbour_hint_mm,
-                       y_mm=y_mm, substrate_z_mm=substrate_z_mm)
+                       y_mm=y_mm, substrate_z_mm=substrate_z_mm, drop_guard_mm=drop_guard_mm)

@@ -1,0 +1,108 @@
+"""Issue 13's simulated-cell number: the nominal job through both fake cameras, calibrated as
+a user would, measured width against what the process laid, per layer.
+
+For each camera model (`camera.fake.sensor`: model, stereo):
+1. uncalibrated: `cellctl simulate nominal`;
+2. calibrated as a cell engineer does it: reference beads through that camera (`cellctl fake
+   reference-beads`, 12 single beads of the cell's material on the bare plate, seed 7), then
+   `cellctl calibrate beads` on them (offset + gain, the cross-section family chosen), then
+   `cellctl simulate nominal --config CAL.yaml`.
+Each run is scored on its run database as the report does (report.summary.laid_summaries):
+every ok slice of a laid bead, from a bead width after its start to a bead width before its
+end, measured minus laid width. Targets (issue 13): per layer, mean within +-0.1 mm, RMS <=
+0.15 mm. The bead ends that window leaves out are scored beside it: the ok slices within a
+bead width of an end, against the laid width there (issue 14: within 0.2 mm).
+Run: .venv/bin/python benchmarks/sim_cell_calibrated.py [--sensors model,stereo]
+(about 3 minutes: each job in real time)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import io
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _common import check, machine, summary  # noqa: E402
+
+from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
+from cellctl.config import load_settings  # noqa: E402
+from cellctl.config.loader import default_config_path  # noqa: E402
+from cellctl.evaluation.reference_beads import reference_beads, write_reference  # noqa: E402
+from cellctl.log import configure_logging  # noqa: E402
+from cellctl.report.data import load_run  # noqa: E402
+from cellctl.report.summary import laid_summaries  # noqa: E402
+from cellctl.sim.cell import simulate  # noqa: E402
+
+MEAN_MM, RMS_MM = 0.1, 0.15
+
+
+def run(settings, db: Path) -> tuple[list, np.ndarray]:
+    """The nominal job; its per-layer laid summaries and its end-slice errors."""
+    result = asyncio.run(simulate(settings, "nominal", db_path=db))
+    return laid_summaries(load_run(db, result.run_id)), result.end_slice_errors_mm
+
+
+def calibrate(sensor: str, tmp: Path) -> Path:
+    """The user's calibration through this camera: CAL.yaml's path."""
+    settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error"])
+    ref = write_reference(settings.camera, reference_beads(12, seed=7), tmp / f"ref-{sensor}")
+    cal = tmp / f"cal-{sensor}.yaml"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = calibrate_beads(ref, cal, settings, ("gain",))
+    if rc != 0:
+        raise SystemExit(f"cellctl calibrate beads failed for {sensor}: exit {rc}")
+    kept = next((ln.split()[1] for ln in printed.getvalue().splitlines() if "<- kept" in ln), "?")
+    fit = [ln.strip() for ln in printed.getvalue().splitlines() if ln.strip().startswith("width =")]
+    print(f"  {sensor}: calibrated on 12 reference beads, profiler.shape {kept}; {fit[0] if fit else ''}")
+    return cal
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sensors", default="model,stereo",
+                    help="camera.fake.sensor values, comma-separated (default model,stereo)")
+    args = ap.parse_args()
+    configure_logging("json", "error")
+    print(f"== the simulated cell through each fake camera, calibrated as a user would, {machine()}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for sensor in args.sensors.split(","):
+            cal = calibrate(sensor, tmp)
+            for label, paths in (("uncalibrated", [default_config_path()]),
+                                 ("calibrated", [default_config_path(), cal])):
+                settings = load_settings(paths, [f"camera.fake.sensor={sensor}",
+                                                 "logging.level=error"])
+                layers, ends = run(settings, tmp / f"{sensor}-{label}.sqlite")
+                rows.append((sensor, label, layers, ends))
+    print("| camera | calibration | layer | slices | width mean / RMS mm | height mean / RMS mm "
+          "| end slices > 0.2 mm / worst mm |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for sensor, label, layers, ends in rows:
+        off = int(np.sum(np.abs(ends) > 0.2))
+        end = f"{off} of {ends.size} / {np.max(np.abs(ends)):.2f}" if ends.size else "none"
+        for s in layers:
+            print(f"| {sensor} | {label} | {s.layer} | {s.slices} | {s.width_mean_mm:+.3f} / "
+                  f"{s.width_rms_mm:.3f} | {s.height_mean_mm:+.3f} / {s.height_rms_mm:.3f} | "
+                  f"{end} |")
+    for sensor, label, layers, _ in rows:
+        if label != "calibrated":
+            continue
+        for s in layers:
+            check(f"{sensor}, calibrated, layer {s.layer}: measured - laid width mean within "
+                  f"+-{MEAN_MM} mm, RMS <= {RMS_MM} mm",
+                  abs(s.width_mean_mm) <= MEAN_MM and s.width_rms_mm <= RMS_MM,
+                  f"mean {s.width_mean_mm:+.3f} mm, RMS {s.width_rms_mm:.3f} mm")
+    return summary()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

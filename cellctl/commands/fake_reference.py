@@ -1,0 +1,58 @@
+"""`cellctl fake reference-beads --out DIR`: reference beads through the simulated camera.
+
+What a cell engineer prints and measures before `cellctl calibrate beads`, made in the
+simulated cell: single straight beads of the cell's material on the bare plate, one depth
+frame each from the print pose through the configured fake camera (`camera.fake.sensor`:
+model or stereo, `--set` to choose), and REFERENCE.yaml with each bead's width and height as
+laid, as calipers would read them. Then:
+
+    cellctl fake reference-beads --out ref/
+    cellctl calibrate beads ref/REFERENCE.yaml --out CAL.yaml
+    cellctl simulate --config CAL.yaml
+
+(cellctl.evaluation.reference_beads; benchmarks/sim_cell_calibrated.py runs the three.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from cellctl.config import Settings
+
+
+def register_reference(fake_sub: argparse._SubParsersAction, parent: argparse.ArgumentParser
+                       ) -> None:
+    """Add `reference-beads` to the `cellctl fake` subcommands."""
+    r = fake_sub.add_parser("reference-beads", parents=[parent],
+                            help="reference beads through the simulated camera, for "
+                            "`cellctl calibrate beads`", description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("--out", metavar="DIR", required=True,
+                   help="where the frames and REFERENCE.yaml go (created if missing)")
+    r.add_argument("--count", type=int, default=12, help="beads (3 to 50; default 12)")
+    r.add_argument("--seed", type=int, default=7, help="the beads' sizes and patches (default 7)")
+    r.set_defaults(handler=run_reference)
+
+
+def run_reference(args: argparse.Namespace, settings: Settings) -> int:
+    from cellctl.evaluation.reference_beads import reference_beads, write_reference
+
+    if not 3 <= args.count <= 50:
+        print(f"cellctl: --count {args.count}: allowed 3 to 50 (a calibration needs at least 3)",
+              file=sys.stderr)
+        return 2
+    if settings.camera.driver != "fake":
+        print(f"cellctl: fake reference-beads renders through the fake camera; camera.driver is "
+              f"{settings.camera.driver!r} (use frames of real beads with `cellctl calibrate "
+              "beads`)", file=sys.stderr)
+        return 2
+    try:
+        path = write_reference(settings.camera, reference_beads(args.count, args.seed), args.out)
+    except OSError as exc:
+        print(f"cellctl: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    print(f"# wrote {args.count} reference beads ({settings.camera.model}, camera.fake.sensor: "
+          f"{settings.camera.fake.sensor}) and {path}")
+    print(f"# next: cellctl calibrate beads {path} --out CAL.yaml")
+    return 0

@@ -1,0 +1,92 @@
+"""Reference beads for `cellctl calibrate beads`, made through the simulated cell's own camera.
+
+A cell engineer calibrates the profiler by printing a few single beads on the bare plate,
+taking a frame of each from the print pose, and measuring each with calipers (issue 13, item
+3). In the simulated cell the same is done here: straight beads of the cell's material (the
+process simulator lays parabolic sections: cellctl.sim.process), painted on a flat plate,
+seen by the fake camera the configuration describes (`camera.fake.sensor`: the sensor model
+or the stereo pair, at the configured mount) with the tool at the job's layer height, and
+"measured" as calipers would: the width and crest height the bead was painted with.
+
+`write_reference` writes one .npz per bead (what `cellctl profile` reads) and REFERENCE.yaml
+beside them: `cellctl fake reference-beads --out DIR`, then `cellctl calibrate beads
+DIR/REFERENCE.yaml --out CAL.yaml`, then `cellctl simulate --config CAL.yaml`
+(benchmarks/sim_cell_calibrated.py does all three).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from cellctl.capture.mount import CameraMount
+from cellctl.config.schema import CameraSection
+from cellctl.link.motion import TOOL_DOWN
+from cellctl.sim.depth_render import write_frame_npz
+from cellctl.sim.heightmap import HeightMap, deposit_bead
+from devices.fake_camera import fake_intrinsics, footprint_margin_mm, frame_sensor_for
+
+# the simulated cell's material and print height (cellctl.sim.cell.cell_job: 6 x 2 mm beads,
+# layers of 2 mm); reference beads span what the cell lays, and some more either way
+SHAPE = "parabolic"
+WIDTH_MM = (4.5, 8.0)
+ASPECT = (2.4, 3.6)  # width / height (the process lays 3)
+STAND_OFF_MM = 2.0
+RASTER_MM = 0.1
+
+
+@dataclass(frozen=True)
+class ReferenceBead:
+    width_mm: float
+    height_mm: float
+    seed: int  # its patch of the plate (the stereo texture) and the frame's noise
+
+
+def reference_beads(count: int = 12, seed: int = 7) -> list[ReferenceBead]:
+    """`count` beads, width and aspect drawn uniformly (deterministic in the seed)."""
+    gen = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        width = float(gen.uniform(*WIDTH_MM))
+        height = width / float(gen.uniform(*ASPECT))
+        out.append(ReferenceBead(round(width, 2), round(height, 2), int(gen.integers(2**31))))
+    return out
+
+
+def render_reference(camera: CameraSection, bead: ReferenceBead
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(depth uint16, K, T_world_camera, depth scale) of one bead laid along world y, the tool
+    above its middle at the print height, pointing down, as the cell's camera sees it."""
+    rng = np.random.default_rng(bead.seed)
+    x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))
+    reach = footprint_margin_mm(camera)
+    hm = HeightMap.empty((x0 - reach, x0 + reach), (y0 - reach, y0 + reach), RASTER_MM)
+    path = np.array([[x0, y0 - reach], [x0, y0 + reach]])
+    deposit_bead(hm, path, 0.0, 2.0 * reach, 0.0, bead.width_mm, bead.height_mm, SHAPE)
+    T = CameraMount(camera).uncorrected(np.array([x0, y0, STAND_OFF_MM]), TOOL_DOWN)
+    sensor = frame_sensor_for(camera)
+    return sensor.frame(hm, T, rng), fake_intrinsics(camera), T, sensor.depth_scale_m
+
+
+def write_reference(camera: CameraSection, beads: list[ReferenceBead], out_dir: str | Path
+                    ) -> Path:
+    """One frame per bead (bead01.npz, ...) and REFERENCE.yaml in `out_dir`; returns the
+    YAML's path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i, bead in enumerate(beads, 1):
+        depth, K, T, scale = render_reference(camera, bead)
+        name = f"bead{i:02d}.npz"
+        write_frame_npz(out / name, depth, K, T, depth_scale=scale,
+                        travel_dir=np.array([0.0, 1.0]))
+        entries.append({"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm})
+    path = out / "REFERENCE.yaml"
+    header = (f"# reference beads through the simulated cell's camera ({camera.model}, "
+              f"camera.fake.sensor: {camera.fake.sensor}); width and height as laid\n")
+    path.write_text(header + yaml.safe_dump({"beads": entries}, sort_keys=False),
+                    encoding="utf-8")
+    return path

@@ -1,0 +1,67 @@
+"""`cellctl fake reference-beads`: the simulated camera's reference beads, and the user's
+calibration made from them (cellctl.evaluation.reference_beads)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from cellctl.cli import main
+
+
+def test_reference_beads_calibrate_the_simulated_camera(tmp_path, capsys):
+    """Frames and REFERENCE.yaml that `cellctl calibrate beads` takes as they are; the
+    calibration it writes brings the model camera's reading of its own reference beads closer
+    to the sizes laid than the raw reading (which its edge blur reads wide)."""
+    ref = tmp_path / "ref"
+    assert main(["fake", "reference-beads", "--out", str(ref), "--count", "4"]) == 0
+    entries = yaml.safe_load((ref / "REFERENCE.yaml").read_text())["beads"]
+    assert [e["frame"] for e in entries] == [f"bead{i:02d}.npz" for i in range(1, 5)]
+    cal = tmp_path / "cal.yaml"
+    assert main(["calibrate", "beads", str(ref / "REFERENCE.yaml"), "--out", str(cal)]) == 0
+    capsys.readouterr()
+    laid = np.array([e["width_mm"] for e in entries])
+    frames = [str(ref / e["frame"]) for e in entries]
+
+    def widths(*extra):
+        assert main(["profile", *frames, "--json", *extra]) == 0
+        out = capsys.readouterr().out.splitlines()
+        return np.array([json.loads(line)["width_mm"] for line in out])
+
+    raw, calibrated = widths() - laid, widths("--config", str(cal)) - laid
+    assert raw.mean() > 0.1  # the blur fattens a bead's foot
+    assert np.sqrt(np.mean(calibrated**2)) < 0.5 * np.sqrt(np.mean(raw**2))
+
+
+def test_reference_beads_refuse_too_few_and_a_real_camera(tmp_path, capsys):
+    out = tmp_path / "ref"
+    assert main(["fake", "reference-beads", "--out", str(out), "--count", "2"]) == 2
+    assert "allowed 3 to 50" in capsys.readouterr().err
+    assert main(["fake", "reference-beads", "--out", str(out),
+                 "--set", "camera.driver=realsense"]) == 2
+    assert "renders through the fake camera" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_the_shipped_calibration_is_what_the_procedure_gives(tmp_path, capsys):
+    """config/sim-model-cal.yaml (the model camera's calibration the simulated-cell benchmarks
+    apply) is what its header's two commands make today: a change to the camera, the renderer
+    or the profiler that moves it fails here, not silently in a benchmark."""
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[1] / "config" / "sim-model-cal.yaml"
+    ref = tmp_path / "ref"
+    assert main(["fake", "reference-beads", "--out", str(ref)]) == 0
+    cal = tmp_path / "cal.yaml"
+    assert main(["calibrate", "beads", str(ref / "REFERENCE.yaml"), "--out", str(cal)]) == 0
+    capsys.readouterr()
+    made = yaml.safe_load(cal.read_text())["profiler"]
+    want = yaml.safe_load(shipped.read_text())["profiler"]
+    assert made["shape"] == want["shape"]
+    for q in ("width", "height"):
+        for term, value in want["sensor"][q].items():
+            assert made["sensor"][q][term] == pytest.approx(value, abs=2e-4), (q, term)
+    assert made["sensor"]["smear_px"] == want["sensor"]["smear_px"]
