@@ -21,6 +21,7 @@ import layer_height  # noqa: E402
 import profiler_speed  # noqa: E402
 import robot_link  # noqa: E402
 import rounded_beads  # noqa: E402
+import sim_cell_calibrated  # noqa: E402
 import simulated_cell  # noqa: E402
 import stereo_calibration  # noqa: E402
 import stereo_camera  # noqa: E402
@@ -32,9 +33,9 @@ def main() -> int:
     for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
                    robot_link, capture_positions, fake_camera_render, stereo_camera,
                    stereo_calibration, actuator_write, flow_control, layer_height, fill_control,
-                   daemon_latency, simulated_cell):
+                   daemon_latency, simulated_cell, sim_cell_calibrated):
         start = time.perf_counter()
-        status |= module.main([]) if module is daemon_latency else module.main()
+        status |= module.main([]) if module in (daemon_latency, sim_cell_calibrated) else module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")
     return status
 

@@ -65,11 +65,11 @@ def calibrate(sensor: str, tmp: Path) -> Path:
     return cal
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default="model,stereo",
                     help="camera.fake.sensor values, comma-separated (default model,stereo)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     configure_logging("json", "error")
     print(f"== the simulated cell through each fake camera, calibrated as a user would, {machine()}")
     rows = []
