@@ -11,8 +11,11 @@ in the scored window, any bead (issue 14: <= 10 % for nominal and speed-ramp); "
 the ok slices within a bead width of an end off the laid width by more than 0.2 mm (issue 14:
 none), of how many, and the largest such difference; the nominal job is run a second time
 with the model camera calibrated as a user would (config/sim-model-cal.yaml), and its end
-slices are the ones checked.
-Run: .venv/bin/python benchmarks/simulated_cell.py   (about 4 minutes: each job in real time)
+slices are the ones checked. speed-ramp is also run without the plan's look ahead
+(control.plan_ahead false: the feedforward on the measured speed's trend) and with a plan
+whose acceleration is 20 % high (control.plan_job: the corners planned quicker than the
+robot runs them), beside the plan of the job the fake IRC5 runs.
+Run: .venv/bin/python benchmarks/simulated_cell.py   (about 6 minutes: each job in real time)
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 ROOT = Path(__file__).resolve().parents[1]
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
 from cellctl.config import load_settings  # noqa: E402
@@ -35,6 +39,8 @@ from cellctl.sim.cell import SCENARIOS, simulate  # noqa: E402
 
 CALIBRATION = ROOT / "config" / "sim-model-cal.yaml"
 CALIBRATED = "nominal (calibrated: config/sim-model-cal.yaml)"
+TREND = "speed-ramp (no plan ahead: control.plan_ahead false)"
+PLAN_OFF = "speed-ramp (a plan 20 % off: its acceleration 1200 mm/s^2)"
 MARKS = 210  # the cell job: 10 beads of 50 mm, a mark every 2.5 mm (speed-ramp has its own job)
 
 
@@ -64,6 +70,18 @@ def main() -> int:
             label = name if closed else f"{name} (open loop)"
             results[label] = r
             print(_row(label, r.summary()), flush=True)
+        # the speed-ramp's corners without the plan's look ahead, and with a plan whose
+        # motion model is off (its acceleration 20 % high: corners planned quicker than run)
+        off = Path(tmp) / "corners-off.yaml"
+        job = yaml.safe_load((ROOT / "config" / "jobs" / "corners_and_curve.yaml").read_text())
+        job["acceleration_mm_s2"] = 1.2 * float(job["acceleration_mm_s2"])
+        off.write_text(yaml.safe_dump(job))
+        for label, sets in ((TREND, ["control.plan_ahead=false"]),
+                            (PLAN_OFF, [f"control.plan_job={off}"])):
+            settings = load_settings(None, ["logging.level=error", *sets])
+            r = asyncio.run(simulate(settings, "speed-ramp", db_path=Path(tmp) / f"{label}.sqlite"))
+            results[label] = r
+            print(_row(label, r.summary()), flush=True)
         # the model camera calibrated as a user would (config/sim-model-cal.yaml: issue 13)
         settings = load_settings([default_config_path(), CALIBRATION], ["logging.level=error"])
         r = asyncio.run(simulate(settings, "nominal", db_path=Path(tmp) / "nominal-cal.sqlite"))
@@ -73,9 +91,9 @@ def main() -> int:
     check("2-layer, 10-bead job <= 60 s", nominal.wall_s <= 60.0,
           f"{nominal.wall_s:.1f} s for a {MARKS}-mark job")
     lost = {k: MARKS - (r.slices + r.gaps) for k, r in results.items()
-            if k != "speed-ramp" and r.slices + r.gaps != MARKS}
+            if not k.startswith("speed-ramp") and r.slices + r.gaps != MARKS}
     check("every mark a slice or a gap", not lost, f"unaccounted: {lost or 'none'}")
-    for name in ("nominal", "speed-ramp"):  # issue 14
+    for name in ("nominal", "speed-ramp", PLAN_OFF):  # issue 14
         worst = results[name].width_worst_relative
         check(f"{name}: every bead laid within +-10 % from 0.5 w to 0.5 w",
               worst <= 0.10, f"worst {100 * worst:.1f} %")

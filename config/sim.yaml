@@ -144,6 +144,8 @@ control:
   start_go_lead_s: 0.01       # the robot's reaction to BEAD_GO
   retract_s: 0.0              # after BEAD_END hold retract_level this long (0: off) ...
   retract_level: 0.0          # ... a suck-back, within actuator.min..max
+  plan_ahead: true            # with the job's plan, the feedforward reads the speed planned ahead (corners)
+  plan_job: null              # the job file the robot runs (cellctl simulate gives the daemon its own)
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
   own_area: true              # beside a neighbour: the bead's own section (after minus before), not the profiler's
   fill_correction: true       # a gap or crowding beside the bead before: the section changed there

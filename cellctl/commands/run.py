@@ -66,12 +66,18 @@ class Recorder:
 
 async def serve(settings: Settings, for_s: float | None = None) -> int:
     """The daemon until SIGINT/SIGTERM (or `for_s`); the exit status."""
-    from cellctl.service.daemon import CellDaemon, StartupError
+    from cellctl.config.errors import ConfigError
+    from cellctl.service.daemon import CellDaemon, StartupError, planned_job
     from cellctl.service.notify import SystemdNotifier
     from cellctl.store import RunStore, StoreError
     from devices.camera import CameraError
     from devices.factory import make_actuator, make_camera
 
+    try:  # control.plan_job: read before anything starts, so a bad file costs nothing
+        plan = planned_job(settings.control.plan_job)
+    except ConfigError as exc:
+        print(f"cellctl: {exc}", file=sys.stderr)
+        return 2
     faults = FaultLog()
     measuring = settings.camera.driver != "fake"
     if not measuring:
@@ -95,7 +101,8 @@ async def serve(settings: Settings, for_s: float | None = None) -> int:
     daemon = CellDaemon(settings, camera=camera,
                         actuator=make_actuator(settings.actuator) if measuring else None,
                         store=store, faults=faults, notifier=notifier,
-                        control_socket=settings.service.control_socket, on_frame=recorder)
+                        control_socket=settings.service.control_socket, on_frame=recorder,
+                        plan=plan)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

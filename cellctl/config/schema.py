@@ -345,6 +345,14 @@ class ControlSection(_Section):
                              "suck-back for devices that have one (0: off)")
     retract_level: float = Field(0.0, description="the setpoint of the retract, in the "
                                  "actuator's unit, within actuator.min..max")
+    plan_ahead: bool = Field(True, description="with the job's plan (control.plan_job, or "
+                             "the simulated cell's own job), the feedforward reads the speed "
+                             "planned ahead of the tool; false: the measured speed's trend")
+    plan_job: str | None = Field(None, description="the job file the robot's program runs "
+                                 "(config/jobs/*.yaml): the feedforward then reads the speed "
+                                 "planned a dead time and a lag ahead of the tool (corners) "
+                                 "instead of the measured speed's trend (control/speed_plan.py); "
+                                 "null: the trend")
     layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
                                  "spot in layer n raises the flow over it in layer n+1")
     own_area: bool = Field(True, description="beside a neighbour, learn from the bead's own "

@@ -34,6 +34,8 @@ from devices.actuator import ActuatorError, FlowActuator
 log = get_logger("cellctl.control")
 
 SpeedSource = Callable[[], tuple[float, float] | None]  # -> (speed mm/s, accel mm/s^2)
+# (bead id, measured speed mm/s) -> the speed planned ahead for the feedforward, or None
+PlannedSpeed = Callable[[int | None, float], float | None]
 
 
 class PoseSpeed:
@@ -103,7 +105,8 @@ class ControlLoop:
                  after_step: Callable[[float, bool], None] | None = None,
                  go: Callable[[int], None] | None = None,
                  start_gate: StartGate = StartGate(),
-                 retract: tuple[float, float] = (0.0, 0.0)) -> None:
+                 retract: tuple[float, float] = (0.0, 0.0),
+                 planned: PlannedSpeed | None = None) -> None:
         self.controller = controller
         self.actuator = actuator
         self.faults = faults
@@ -126,6 +129,9 @@ class ControlLoop:
         self.start_gate = start_gate
         self._start: _Start | None = None
         self._bead_speed = 0.0  # the programmed speed of the bead being laid (0: unknown)
+        self._bead_id: int | None = None
+        # the job's planned speed ahead of the tool (speed_plan.py; None: the speed's trend)
+        self.planned = planned
         # (level, seconds) after each BEAD_END before the safe value: a suck-back
         self.retract_level, self.retract_s = retract
         self._retract_until: float | None = None
@@ -148,6 +154,7 @@ class ControlLoop:
         self.laying = True
         self._bead_start_t = self.clock()
         self._bead_speed = speed_mm_s
+        self._bead_id = bead_id
         self._start = (_Start(bead_id, speed_mm_s, self._bead_start_t)
                        if self.go is not None and bead_id is not None and speed_mm_s > 0
                        else None)
@@ -232,8 +239,12 @@ class ControlLoop:
             if self.area_scale_fn is not None:
                 self.controller.area_scale = self.area_scale_fn()
             starting, dead = self._starting(now, v), self.controller.params.dead_time_s
+            ahead = (self.planned(self._bead_id, v)
+                     if self.planned is not None and self.laying and not starting else None)
             if starting:  # the tool stands (or starts): command the bead's flow already
                 v, a = max(v, self._start.speed_mm_s), 0.0  # type: ignore[union-attr]
+            elif ahead is not None:  # the plan says what comes: its speed, already ahead
+                v, a = ahead, 0.0
             elif self._bead_speed > 0 and a > 0 and dead > 0:  # the lead on the speed's trend
                 # never goes past the programmed speed: the tool does not (an override only
                 # slows it); at the end of a start's ramp the trend's lag read 3x the flow

@@ -27,12 +27,16 @@ from pathlib import Path
 from typing import Any
 
 from cellctl.capture.service import CaptureService
+from cellctl.config.errors import ConfigError
 from cellctl.config.schema import Settings
 from cellctl.control.flow import FlowController
-from cellctl.control.loop import ControlLoop, PoseSpeed, StartGate
+from cellctl.control.loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.control.slices import controller_params
+from cellctl.control.speed_plan import SpeedPlan
 from cellctl.faults import FaultLog, store_listener
 from cellctl.link.codec import Frame
+from cellctl.link.jobs import JobError, load_job
+from cellctl.link.motion import Trajectory, plan_job
 from cellctl.link.protocol import Message
 from cellctl.link.server import RobotLink, pose_state
 from cellctl.log import get_logger
@@ -56,6 +60,17 @@ class StartupError(Exception):
         self.device = device
 
 
+def planned_job(path: str | None) -> Trajectory | None:
+    """`control.plan_job` read and planned (None: not set). A file that is missing or not a
+    valid job stops the start-up, naming the key and what is wrong."""
+    if path is None:
+        return None
+    try:
+        return plan_job(load_job(path))
+    except (JobError, OSError, ValueError) as exc:
+        raise ConfigError(f"control.plan_job = {path!r}: {exc}") from None
+
+
 class CellDaemon:
     """One cell's daemon. `await start()`, then `await run(stop)` until the stop event, then
     `await shutdown()`; or all three with `serve(stop)`."""
@@ -65,8 +80,12 @@ class CellDaemon:
                  faults: FaultLog | None = None, notifier: SystemdNotifier | None = None,
                  robot_port: int | None = None,
                  control_socket: str | Path | None = None, keep_results: bool = False,
-                 on_frame: Callable[[float, Frame], None] | None = None) -> None:
+                 on_frame: Callable[[float, Frame], None] | None = None,
+                 plan: Trajectory | None = None) -> None:
         self.settings = settings
+        # the job the robot runs, planned: the feedforward reads its speed ahead (None: the
+        # file at control.plan_job, if any)
+        self.plan = plan if plan is not None else planned_job(settings.control.plan_job)
         self.faults = faults or FaultLog()
         self.store = store
         self.notifier = notifier
@@ -100,6 +119,21 @@ class CellDaemon:
         if store is not None:
             self.faults.subscribe(store_listener(store))
 
+    def _planned_speed(self) -> PlannedSpeed | None:
+        """The loop's look at the plan: the speed planned where the newest pose is, a dead
+        time and the led lag ahead (what the feedforward aims for: docs/control.md)."""
+        if self.plan is None or not self.settings.control.plan_ahead:
+            return None
+        plan = SpeedPlan.from_trajectory(self.plan)
+        p = controller_params(self.settings)
+        lead = p.dead_time_s + p.lag_s / max(p.advance, 1.0)
+
+        def planned(bead_id: int | None, speed_mm_s: float) -> float | None:
+            pose = self.buffer.latest()
+            return None if pose is None else plan.ahead(bead_id, pose.position, speed_mm_s, lead)
+
+        return planned
+
     def _control_loop(self, actuator: FlowActuator) -> ControlLoop:
         c = self.settings.control
         pose_speed = PoseSpeed(self.buffer)
@@ -115,7 +149,8 @@ class CellDaemon:
                            go=self.link.bead_go if c.start_wait else None,
                            start_gate=StartGate(c.start_ready, c.start_max_wait_s,
                                                 c.start_go_lead_s),
-                           retract=(c.retract_level, c.retract_s))
+                           retract=(c.retract_level, c.retract_s),
+                           planned=self._planned_speed())
         self.link.gates_bead_starts = c.start_wait  # the loop answers BEAD_GO
         self.feedback.attach(loop)
         step_done = loop.after_step

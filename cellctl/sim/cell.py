@@ -308,7 +308,10 @@ async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: 
                      durable=settings.store.durable, note=f"cellctl simulate {scenario}")
     daemon = CellDaemon(scaled_for(settings, time_scale), camera=peers.camera,
                         actuator=actuator, store=store, faults=FaultLog(), robot_port=0,
-                        keep_results=True)  # each bead's speed: its BEAD_START's
+                        keep_results=True,  # each bead's speed: its BEAD_START's
+                        # the job the fake IRC5 runs (control.plan_ahead), unless the
+                        # configuration names another (control.plan_job: a plan that is off)
+                        plan=traj if settings.control.plan_job is None else None)
     await daemon.start()  # a StartupError: the caller closes the cell
     peers.start_robot(daemon.link.port)
     stop = asyncio.Event()
