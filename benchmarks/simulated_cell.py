@@ -9,9 +9,10 @@ are scored beside them (issue 14): start / end = mean |laid width - target| over
 first / last bead width, caps included; "worst bead %" = the largest |laid - target| / target
 in the scored window, any bead (issue 14: <= 10 % for nominal and speed-ramp); "end slices" =
 the ok slices within a bead width of an end off the laid width by more than 0.2 mm (issue 14:
-none), of how many, and the largest such difference; the nominal job is run a second time
-with the model camera calibrated as a user would (config/sim-model-cal.yaml), and its end
-slices are the ones checked. speed-ramp is also run without the plan's look ahead
+none), of how many, and the largest such difference; nominal and speed-ramp are run a second
+time with the model camera calibrated as a user would (config/sim-model-cal.yaml), and their
+end slices are the ones checked (an uncalibrated camera's bias is issue 13's, not the
+ends'). speed-ramp is also run without the plan's look ahead
 (control.plan_ahead false: the feedforward on the measured speed's trend) and with a plan
 whose acceleration is 20 % high (control.plan_job: the corners planned quicker than the
 robot runs them), beside the plan of the job the fake IRC5 runs.
@@ -38,10 +39,13 @@ from cellctl.log import configure_logging  # noqa: E402
 from cellctl.sim.cell import SCENARIOS, simulate  # noqa: E402
 
 CALIBRATION = ROOT / "config" / "sim-model-cal.yaml"
-CALIBRATED = "nominal (calibrated: config/sim-model-cal.yaml)"
 TREND = "speed-ramp (no plan ahead: control.plan_ahead false)"
 PLAN_OFF = "speed-ramp (a plan 20 % off: its acceleration 1200 mm/s^2)"
 MARKS = 210  # the cell job: 10 beads of 50 mm, a mark every 2.5 mm (speed-ramp has its own job)
+
+
+def calibrated(name: str) -> str:
+    return f"{name} (calibrated: config/sim-model-cal.yaml)"
 
 
 def _row(name: str, d: dict) -> str:
@@ -84,9 +88,10 @@ def main() -> int:
             print(_row(label, r.summary()), flush=True)
         # the model camera calibrated as a user would (config/sim-model-cal.yaml: issue 13)
         settings = load_settings([default_config_path(), CALIBRATION], ["logging.level=error"])
-        r = asyncio.run(simulate(settings, "nominal", db_path=Path(tmp) / "nominal-cal.sqlite"))
-        results[CALIBRATED] = r
-        print(_row(CALIBRATED, r.summary()), flush=True)
+        for name in ("nominal", "speed-ramp"):
+            r = asyncio.run(simulate(settings, name, db_path=Path(tmp) / f"{name}-cal.sqlite"))
+            results[calibrated(name)] = r
+            print(_row(calibrated(name), r.summary()), flush=True)
     nominal = results["nominal"]
     check("2-layer, 10-bead job <= 60 s", nominal.wall_s <= 60.0,
           f"{nominal.wall_s:.1f} s for a {MARKS}-mark job")
@@ -99,7 +104,7 @@ def main() -> int:
               worst <= 0.10, f"worst {100 * worst:.1f} %")
     # the end slices against what was laid there, through a calibrated camera: an uncalibrated
     # one's bias (the model camera reads a bead's foot wide) is issue 13's, not the ends'
-    for name in (CALIBRATED, "speed-ramp"):
+    for name in (calibrated("nominal"), calibrated("speed-ramp")):
         ends = results[name].end_slice_errors_mm
         off = int(np.sum(np.abs(ends) > 0.2))
         check(f"{name}: end slices within 0.2 mm of laid, or ok: false", off == 0,
