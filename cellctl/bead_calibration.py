@@ -20,15 +20,17 @@ from cellctl.config.explain import read_yaml
 from cellctl.inputs import InputError, expand_paths, load_frame
 from cellctl.profiler.frame import slice_geometry
 from cellctl.profiler.params import ProfilerParams
-from cellctl.profiler.sensor import SensorParams, SensorTerms, SensorView, view_of
+from cellctl.profiler.sensor import AreaTerms, SensorParams, SensorTerms, SensorView, view_of
 
 WIDTH_RANGE_MM = (1.0, 30.0)
 HEIGHT_RANGE_MM = (0.2, 20.0)
+AREA_RANGE_MM2 = (0.1, 600.0)
 MIN_BEADS = 3
 TERMS = ("gain", "across", "distance")  # the offset is always fitted
 DEFAULT_TERMS = ("gain",)  # what 12 stereo beads support (docs/profiler.md)
 CANDIDATE_SHAPES = ("parabolic", "cosine", "elliptical")  # tried besides the configured one
 _ENTRY_KEYS = {"frame", "width_mm", "height_mm"}
+_OPTIONAL_KEYS = {"area_mm2"}  # weighed: mass / (density x length); on every bead or none
 
 
 class CalibrationError(Exception):
@@ -41,6 +43,7 @@ class ReferenceBead:
     width_mm: float
     height_mm: float
     where: str  # file:line of the entry
+    area_mm2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,7 @@ class MeasuredBead:
     width_mm: float  # as measured, uncorrected (mean over a directory's frames)
     height_mm: float
     view: SensorView
+    area_mm2: float = math.nan
 
 
 def read_reference(path: str | Path) -> list[ReferenceBead]:
@@ -66,24 +70,36 @@ def read_reference(path: str | Path) -> list[ReferenceBead]:
     out = []
     for i, entry in enumerate(beads):
         where = f"{path}:{lines.get(f'beads.{i}', '?')}"
-        if not isinstance(entry, dict) or set(entry) != _ENTRY_KEYS:
+        if (not isinstance(entry, dict) or not _ENTRY_KEYS <= set(entry)
+                or set(entry) - _ENTRY_KEYS - _OPTIONAL_KEYS):
             got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
-            raise CalibrationError(f"{where}: beads[{i}] must have exactly the keys frame, "
-                                   f"width_mm, height_mm; got {got}")
+            raise CalibrationError(f"{where}: beads[{i}] must have the keys frame, width_mm, "
+                                   f"height_mm and may have area_mm2; got {got}")
         frame = entry["frame"]
         if not isinstance(frame, str) or not frame:
             raise CalibrationError(f"{where}: beads[{i}].frame must be a path (a .npz depth "
                                    f"frame or a directory of one bead's frames); got {frame!r}")
         sizes = []
-        for key, (lo, hi) in (("width_mm", WIDTH_RANGE_MM), ("height_mm", HEIGHT_RANGE_MM)):
-            value = entry[key]
+        for key, (lo, hi), unit in (("width_mm", WIDTH_RANGE_MM, "mm"),
+                                    ("height_mm", HEIGHT_RANGE_MM, "mm"),
+                                    ("area_mm2", AREA_RANGE_MM2, "mm^2")):
+            value = entry.get(key)
+            if value is None and key in _OPTIONAL_KEYS:
+                sizes.append(None)
+                continue
             if (isinstance(value, bool) or not isinstance(value, int | float)
                     or not math.isfinite(value) or not lo <= value <= hi):
                 raise CalibrationError(f"{where}: beads[{i}].{key} = {value!r}: must be a "
-                                       f"number of mm from {lo:g} to {hi:g}")
+                                       f"number of {unit} from {lo:g} to {hi:g}")
             sizes.append(float(value))
         frame_path = Path(frame) if Path(frame).is_absolute() else path.parent / frame
-        out.append(ReferenceBead(frame_path, sizes[0], sizes[1], where))
+        out.append(ReferenceBead(frame_path, sizes[0], sizes[1], where, sizes[2]))
+    with_area = [b.area_mm2 is not None for b in out]
+    if any(with_area) and not all(with_area):
+        first = out[with_area.index(not with_area[0])].where
+        raise CalibrationError(f"{first}: area_mm2 is given on some beads and not on others; "
+                               "give it on every bead (it fits the area's own correction) or "
+                               "on none")
     if len(out) < MIN_BEADS:
         raise CalibrationError(f"{path}: {len(out)} reference bead(s); a calibration needs "
                                f"at least {MIN_BEADS}")
@@ -117,7 +133,8 @@ def measure_reference(bead: ReferenceBead, params: ProfilerParams,
     return MeasuredBead(bead, float(np.mean([p.width_mm for p in profiles])),
                         float(np.mean([p.height_mm for p in profiles])),
                         SensorView(float(np.mean([v.across for v in views])),
-                                   float(np.mean([v.distance_mm for v in views]))))
+                                   float(np.mean([v.distance_mm for v in views]))),
+                        float(np.mean([p.area_mm2 for p in profiles])))
 
 
 def _view(frame, params: ProfilerParams, plane_correction: np.ndarray) -> SensorView:
@@ -163,7 +180,41 @@ def fit(beads: list[MeasuredBead], terms: tuple[str, ...] = DEFAULT_TERMS) -> Se
             raise CalibrationError(f"the {name} fit {values} is outside what the correction "
                                    f"allows ({exc.errors()[0]['msg']}): check the reference "
                                    "values and frames") from None
+    if all(b.ref.area_mm2 is not None for b in beads):
+        fitted["area"] = _fit_area(beads, "gain" in terms)
     return SensorParams(**fitted)
+
+
+def _fit_area(beads: list[MeasuredBead], gain: bool) -> AreaTerms:
+    """The area's offset (and gain) on the reference areas, from the raw measured areas."""
+    q = np.array([b.area_mm2 for b in beads])
+    ref = np.array([b.ref.area_mm2 for b in beads])
+    if gain and np.ptp(q) > 0:
+        coef = np.linalg.lstsq(np.column_stack([np.ones_like(q), q]), ref, rcond=None)[0]
+        values = {"offset_mm2": round(float(coef[0]), 4), "gain": round(float(coef[1]), 5)}
+    else:
+        values = {"offset_mm2": round(float(np.mean(ref - q)), 4)}
+    try:
+        return AreaTerms(**values)
+    except ValidationError as exc:
+        raise CalibrationError(f"the area fit {values} is outside what the correction allows "
+                               f"({exc.errors()[0]['msg']}): check the reference areas") from None
+
+
+def area_residuals(beads: list[MeasuredBead], sensor: SensorParams) -> np.ndarray:
+    """Corrected minus reference area, % of the reference (empty without reference areas)."""
+    if not beads or any(b.ref.area_mm2 is None for b in beads):
+        return np.array([])
+    out = []
+    for b in beads:
+        if sensor.area.identity:
+            rw = sensor.width.apply(b.width_mm, b.view) / b.width_mm
+            rh = sensor.height.apply(b.height_mm, b.view) / b.height_mm
+            a = b.area_mm2 * rw * rh
+        else:
+            a = sensor.area.apply(b.area_mm2)
+        out.append(100.0 * (a - b.ref.area_mm2) / b.ref.area_mm2)
+    return np.array(out)
 
 
 def residuals(beads: list[MeasuredBead], sensor: SensorParams) -> np.ndarray:

@@ -18,4 +18,7 @@ profiler:
       gain: 0.9918
       across_mm: 0.0
       distance_mm: 0.0
+    area:
+      offset_mm2: 0.0017
+      gain: 1.0016
     smear_px: 2.5

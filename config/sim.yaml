@@ -32,6 +32,9 @@ profiler:
       gain: 1.0
       across_mm: 0.0
       distance_mm: 0.0
+    area:             # the area's own correction (reference beads with area_mm2); else it follows width x height
+      offset_mm2: 0.0
+      gain: 1.0
     smear_px: 2.5     # px the camera smears depth across a step; a later layer's fit skips the flank that close to a gap below
 
 camera:

@@ -141,7 +141,13 @@ def test_refuses_a_missing_reference_file(tmp_path, capsys):
     ("- frame: a.npz\n", ("top level must be a mapping",)),
     ("bead:\n  - frame: a.npz\n", ("'beads'",)),
     ("beads:\n  - frame: ref/bead00.npz\n    widht_mm: 7\n    height_mm: 3\n",
-     ("beads[0]", "exactly the keys frame, width_mm, height_mm")),
+     ("beads[0]", "must have the keys frame, width_mm, height_mm and may have area_mm2")),
+    ("beads:\n  - frame: ref/bead00.npz\n    width_mm: 7\n    height_mm: 3\n    area_mm2: 0\n",
+     ("beads[0].area_mm2 = 0", "mm^2 from 0.1 to 600")),
+    ("beads:\n  - {frame: ref/bead00.npz, width_mm: 7, height_mm: 3, area_mm2: 14}\n"
+     "  - {frame: ref/bead01.npz, width_mm: 7, height_mm: 3}\n"
+     "  - {frame: ref/bead02.npz, width_mm: 7, height_mm: 3}\n",
+     ("area_mm2 is given on some beads and not on others",)),
 ])
 def test_refuses_a_malformed_reference(frames, tmp_path, capsys, text, words):
     _refused(capsys, _reference(frames, "bad.yaml", text=text), tmp_path / "CAL.yaml", *words)

@@ -61,7 +61,7 @@ def test_the_shipped_calibration_is_what_the_procedure_gives(tmp_path, capsys):
     made = yaml.safe_load(cal.read_text())["profiler"]
     want = yaml.safe_load(shipped.read_text())["profiler"]
     assert made["shape"] == want["shape"]
-    for q in ("width", "height"):
+    for q in ("width", "height", "area"):
         for term, value in want["sensor"][q].items():
             assert made["sensor"][q][term] == pytest.approx(value, abs=2e-4), (q, term)
     assert made["sensor"]["smear_px"] == want["sensor"]["smear_px"]

@@ -3,6 +3,8 @@ the default changing nothing, and the fragment loading (and refused) as configur
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -157,3 +159,31 @@ def test_a_bad_fragment_is_refused_with_its_file_line_and_key(tmp_path, capsys, 
             assert word in str(exc.value), str(exc.value)
     assert main(["profile", "nothing.npz", "--config", str(cell), "--config", str(cal)]) == 2
     assert "profiler.sensor" in capsys.readouterr().err
+
+
+def test_fitted_area_terms_replace_the_ratio_rule():
+    """With reference areas the area has its own correction (a blur conserves the section
+    while the width correction takes its wide foot off); without, it follows the ratios."""
+    from cellctl.profiler.sensor import AreaTerms
+
+    sensor = SensorParams(width=SensorTerms(offset_mm=-0.5), area=AreaTerms(offset_mm2=0.2,
+                                                                           gain=0.95))
+    prof = correct(_profile(), sensor, SensorView(1.0, 100.0))
+    assert prof.width_mm == pytest.approx(7.5)
+    assert prof.area_mm2 == pytest.approx(0.2 + 0.95 * 10.0)
+    assert prof.extra["sensor_raw"]["area_mm2"] == 10.0
+
+
+def test_fit_recovers_the_area_from_reference_areas():
+    from cellctl.bead_calibration import area_residuals
+
+    beads = []
+    for w, a in ((5.0, 8.0), (6.0, 11.0), (7.0, 15.0), (8.0, 19.0)):
+        ref = ReferenceBead(Path("x.npz"), w, 0.3 * w, "x:1", area_mm2=1.02 * a - 0.3)
+        beads.append(MeasuredBead(ref, w + 0.2, 0.3 * w, SensorView(1.0, 100.0), a))
+    got = fit(beads, ("gain",))
+    assert (got.area.offset_mm2, got.area.gain) == pytest.approx((-0.3, 1.02), abs=1e-3)
+    assert np.abs(area_residuals(beads, got)).max() < 0.05
+    no_areas = [MeasuredBead(ReferenceBead(b.ref.frame, b.ref.width_mm, b.ref.height_mm, "x"), b.width_mm,
+                             b.height_mm, b.view, b.area_mm2) for b in beads]
+    assert fit(no_areas, ("gain",)).area.identity

@@ -14,6 +14,7 @@ from cellctl.bead_calibration import (
     CANDIDATE_SHAPES,
     CalibrationError,
     Fit,
+    area_residuals,
     calibrate,
     calibration_yaml,
     read_reference,
@@ -87,4 +88,12 @@ def _report(reference: str | Path, best: Fit, tried: list, terms: tuple[str, ...
         print(f"  {name} = {t.offset_mm:+.4f} mm + {t.gain:.4f} x measured "
               f"{t.across_mm:+.4f} mm x sin^2(baseline, bead) "
               f"{t.distance_mm:+.4f} mm x (distance / 100 mm - 1)")
+    a0, a1 = area_residuals(best.beads, SensorParams()), area_residuals(best.beads, best.sensor)
+    if a0.size:  # the reference areas were given: the area has its own correction
+        a = best.sensor.area
+        print(f"  area = {a.offset_mm2:+.4f} mm^2 + {a.gain:.4f} x measured; residual RMS "
+              f"{np.sqrt(np.mean(a0 ** 2)):.2f} % -> {np.sqrt(np.mean(a1 ** 2)):.2f} %")
+    else:
+        print("  area: follows the width and height (no reference areas: give area_mm2, "
+              "weighed, to correct it too)")
     return rms

@@ -6,7 +6,8 @@ taking a frame of each from the print pose, and measuring each with calipers (is
 process simulator lays parabolic sections: cellctl.sim.process), painted on a flat plate,
 seen by the fake camera the configuration describes (`camera.fake.sensor`: the sensor model
 or the stereo pair, at the configured mount) with the tool at the job's layer height, and
-"measured" as calipers would: the width and crest height the bead was painted with.
+"measured" as calipers would: the width and crest height the bead was painted with, and its
+section's area as weighing a length of it would give.
 
 `write_reference` writes one .npz per bead (what `cellctl profile` reads) and REFERENCE.yaml
 beside them: `cellctl fake reference-beads --out DIR`, then `cellctl calibrate beads
@@ -43,6 +44,12 @@ class ReferenceBead:
     width_mm: float
     height_mm: float
     seed: int  # its patch of the plate (the stereo texture) and the frame's noise
+
+    @property
+    def area_mm2(self) -> float:
+        """The section laid (a parabola's 2/3 of width x height): what weighing a length of
+        the bead gives (mass / (density x length))."""
+        return 2.0 / 3.0 * self.width_mm * self.height_mm
 
 
 def reference_beads(count: int = 12, seed: int = 7) -> list[ReferenceBead]:
@@ -83,7 +90,8 @@ def write_reference(camera: CameraSection, beads: list[ReferenceBead], out_dir: 
         name = f"bead{i:02d}.npz"
         write_frame_npz(out / name, depth, K, T, depth_scale=scale,
                         travel_dir=np.array([0.0, 1.0]))
-        entries.append({"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm})
+        entries.append({"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm,
+                        "area_mm2": round(bead.area_mm2, 3)})
     path = out / "REFERENCE.yaml"
     header = (f"# reference beads through the simulated cell's camera ({camera.model}, "
               f"camera.fake.sensor: {camera.fake.sensor}); width and height as laid\n")

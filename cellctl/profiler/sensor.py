@@ -9,9 +9,12 @@ correction is a small linear model per quantity q (width, height), in mm:
 theta is the angle between the stereo baseline (the camera's x axis) and the bead's axis
 (90 degrees: the baseline runs across the bead), d the distance from the camera to the
 slice along the optical axis. The defaults (offset 0, gain 1, the rest 0) change nothing;
-`cellctl calibrate beads` fits the terms by least squares on reference beads. The area and
-the mean height follow the width and height ratios (the section keeps its shape), the edges
-move symmetrically about the centre. Why this model: docs/profiler.md.
+`cellctl calibrate beads` fits the terms by least squares on reference beads. The mean
+height follows the height ratio and the area the width and height ratios (the section keeps
+its shape), unless the reference beads' areas were known and the area has its own offset and
+gain (`area`: a pinned family reads the width best but carries its own fill factor, and the
+flow loop controls on area); the edges move symmetrically about the centre. Why this model:
+docs/profiler.md.
 """
 
 from __future__ import annotations
@@ -50,6 +53,23 @@ class SensorTerms(BaseModel):
                 + self.distance_mm * view.distance_term)
 
 
+class AreaTerms(BaseModel):
+    """The area's own correction, fitted where the reference beads' areas are known (weighed:
+    mass / (density x length)); without it the area follows the width and height ratios."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    offset_mm2: float = Field(0.0, ge=-200.0, le=200.0, description="constant added, mm^2")
+    gain: float = Field(1.0, ge=0.2, le=5.0, description="factor on the measured area")
+
+    @property
+    def identity(self) -> bool:
+        return self.offset_mm2 == 0.0 and self.gain == 1.0
+
+    def apply(self, measured: float) -> float:
+        return self.offset_mm2 + self.gain * measured
+
+
 class SensorParams(BaseModel):
     """`profiler.sensor`: the depth camera's correction of a frame slice (default: none), and
     how far it smears depth across a step (the smear guard, drop_guard.py)."""
@@ -58,6 +78,7 @@ class SensorParams(BaseModel):
 
     width: SensorTerms = SensorTerms()
     height: SensorTerms = SensorTerms()
+    area: AreaTerms = AreaTerms()
     smear_px: float = Field(
         2.5, ge=0.0, le=20.0,
         description="how far the camera smears depth across a step, in pixels (a matcher's "
@@ -67,7 +88,7 @@ class SensorParams(BaseModel):
     @property
     def identity(self) -> bool:
         """No correction of the sizes (the smear guard is not a correction: it chooses data)."""
-        return self.width.identity and self.height.identity
+        return self.width.identity and self.height.identity and self.area.identity
 
     def guard_mm(self, K: np.ndarray, distance_mm: float) -> float:
         """The smear at a slice `distance_mm` along the optical axis: smear_px pixels there."""
@@ -114,7 +135,12 @@ the record of the raw reading, and the next slice's warm start (`raw_previous`).
                                    "right_edge_mm": profile.right_edge_mm}
     profile.width_mm, profile.height_mm = w, h
     if profile.area_mm2 is not None:
-        profile.area_mm2 *= rw * rh
+        raw_area = profile.area_mm2
+        profile.area_mm2 = (sensor.area.apply(raw_area) if not sensor.area.identity
+                            else raw_area * rw * rh)
+        if not profile.area_mm2 > 0.0:  # a fit extrapolated past its beads: the ratios
+            profile.area_mm2 = raw_area * rw * rh
+        profile.extra["sensor_raw"]["area_mm2"] = raw_area
     if profile.mean_height_mm is not None:
         profile.mean_height_mm *= rh
     if profile.left_edge_mm is not None and profile.right_edge_mm is not None:
