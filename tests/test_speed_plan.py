@@ -93,3 +93,12 @@ def test_a_plan_job_that_is_no_job_stops_the_start_naming_the_key(tmp_path, caps
         assert main(["run", "--for-s", "0.1", "--set", f"control.plan_job={path}"]) == 2
         err = capsys.readouterr().err
         assert "control.plan_job" in err and str(path) in err
+
+
+def test_simulate_refuses_a_bad_plan_job_before_the_cell_starts(tmp_path, capsys):
+    missing = tmp_path / "missing.yaml"
+    assert main(["simulate", "nominal", "--no-report", "--out", str(tmp_path / "run"),
+                 "--set", f"control.plan_job={missing}"]) == 2
+    err = capsys.readouterr().err
+    assert "control.plan_job" in err and str(missing) in err
+    assert not (tmp_path / "run" / "runs.sqlite").exists()

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from cellctl.config import Settings
+from cellctl.config import ConfigError, Settings
 from cellctl.sim.cell import SCENARIOS
 
 
@@ -66,8 +66,12 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     if not 0.25 <= args.time_scale <= 4.0:
         print(f"cellctl: --time-scale {args.time_scale:g}: allowed 0.25..4", file=sys.stderr)
         return 2
-    result = asyncio.run(simulate(settings, args.scenario, closed_loop=not args.open_loop,
-                                  db_path=db, progress=progress, time_scale=args.time_scale))
+    try:
+        result = asyncio.run(simulate(settings, args.scenario, closed_loop=not args.open_loop,
+                                      db_path=db, progress=progress, time_scale=args.time_scale))
+    except ConfigError as exc:  # control.plan_job: missing, or not a job
+        print(f"cellctl: {exc}", file=sys.stderr)
+        return 2
     if sys.stderr.isatty() and not args.json:
         print(file=sys.stderr)
     if not args.no_report and result.run_id is not None:

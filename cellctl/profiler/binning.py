@@ -20,8 +20,10 @@ import numpy as np
 
 MAD_TO_SIGMA = 1.4826
 NOISE_FLOOR_MM = 0.01  # below any depth camera's noise of one point at a bead's distance
-# a point this far (or four noise sigmas) below a held substrate is a drop, not noise
-DROP_MM = 0.3
+# a point this far (or four noise sigmas) below a held substrate is a drop (a gap between the
+# beads below), not a slope: at 0.3 mm the flank of a layer-1 bead over the clog scenario's
+# clearing blob counted, and that bead was laid 47 % narrow there (41 % with 1 mm, as without)
+DROP_MM = 1.0
 
 
 @dataclass(slots=True)

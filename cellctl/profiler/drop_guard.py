@@ -8,8 +8,9 @@ flank reads low, and a fit through it puts the contact edge inside the bead (the
 cell's sensor model, 1 px of blur: layer-1 beads read 0.13 mm narrow). On the bead's own
 layer-0 foot there is no drop (the substrate meets the flank), so nothing changes there.
 
-The guard takes those bins out of the fit: bins within `guard_mm` of a point that lies below
-the held substrate (`CrossSection.low`), themselves above it. The low bins stay: they say
+The guard takes those bins out of the fit: bins within `guard_mm` of a point that lies a
+gap's depth below the held substrate (`CrossSection.low`: binning.DROP_MM), themselves above
+it. The low bins stay: they say
 where the bead is not, and without them a stereo frame's fit ran out over the gap (layer 1
 through the stereo camera: +1.2 mm on one slice in nine; a smeared point just inside the
 edge that reads low costs 0.02-0.05 mm instead). The learnt or pinned

@@ -30,7 +30,7 @@ from cellctl.faults import FaultLog
 from cellctl.link.jobs import Job, load_job
 from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
-from cellctl.service.daemon import CellDaemon
+from cellctl.service.daemon import CellDaemon, planned_job
 from cellctl.sim.cell_process import CellOutcome, CellPeers
 from cellctl.sim.laid import store_laid
 from cellctl.sim.process import BeadRecord, ProcessSim, clog, drift
@@ -261,6 +261,10 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     if given (benchmarks/daemon_latency.py leaves the daemon a core)."""
     wall0 = time.monotonic()
     traj = scenario_trajectory(scenario)
+    # the daemon's plan: the job the fake IRC5 runs (control.plan_ahead), unless the
+    # configuration names another (control.plan_job: a plan that is off); a bad file raises
+    # ConfigError here, before anything starts
+    plan = planned_job(settings.control.plan_job) or traj
     if not 0.25 <= time_scale <= 4.0:
         raise ValueError(f"time_scale {time_scale:g} is outside 0.25..4 (at more than 4x the "
                          f"camera sees too few frames per mark)")
@@ -277,7 +281,7 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
                                                           "host": "127.0.0.1"})})
     peers = CellPeers(settings, scenario, time_scale=time_scale, cpus=peer_cpus)
     try:
-        daemon, store, outcome = await _run_cell(settings, scenario, traj, peers, db_path,
+        daemon, store, outcome = await _run_cell(settings, scenario, plan, peers, db_path,
                                                  progress, time_scale)
     finally:
         peers.close()
@@ -294,10 +298,11 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     return result
 
 
-async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: CellPeers,
+async def _run_cell(settings: Settings, scenario: str, plan: Trajectory, peers: CellPeers,
                     db_path, progress, time_scale: float
                     ) -> tuple[CellDaemon, RunStore, CellOutcome]:
-    """The daemon against the cell's process, from start-up to the cell's outcome."""
+    """The daemon against the cell's process, from start-up to the cell's outcome; `plan`
+    is the job the daemon is told the robot runs."""
     from devices.modbus import ModbusActuator
 
     await peers.start()
@@ -309,9 +314,7 @@ async def _run_cell(settings: Settings, scenario: str, traj: Trajectory, peers: 
     daemon = CellDaemon(scaled_for(settings, time_scale), camera=peers.camera,
                         actuator=actuator, store=store, faults=FaultLog(), robot_port=0,
                         keep_results=True,  # each bead's speed: its BEAD_START's
-                        # the job the fake IRC5 runs (control.plan_ahead), unless the
-                        # configuration names another (control.plan_job: a plan that is off)
-                        plan=traj if settings.control.plan_job is None else None)
+                        plan=plan)
     await daemon.start()  # a StartupError: the caller closes the cell
     peers.start_robot(daemon.link.port)
     stop = asyncio.Event()
