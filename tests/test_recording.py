@@ -30,6 +30,10 @@ layers:
 """
 
 
+BEAD_WIDTH_MM = 6.0
+LENGTH_MM = {1: 59.56, 2: 40.0}  # bead 1's corner blended off 0.44 mm
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """One live run of the simulated cell (~4 s of job at twice real time), recorded."""
@@ -75,7 +79,15 @@ def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) 
     straight = [r for r in ok if r["turn_deg"] < 10.0]
     assert len(straight) >= len(ok) - 4  # the slices at the corner are flagged
     for r in straight:  # the fake camera's bead through the real profiler
-        assert abs(r["width_mm"] - 6.0) < 0.4 and abs(r["height_mm"] - 2.0) < 0.3, r
+        s = 2.5 * r["index"]
+        if BEAD_WIDTH_MM <= s <= LENGTH_MM[r["bead_id"]] - BEAD_WIDTH_MM:
+            assert abs(r["width_mm"] - 6.0) < 0.4 and abs(r["height_mm"] - 2.0) < 0.3, r
+        else:
+            # within a bead width of an end the laid bead is not the target: the start's
+            # overshoot lays 6.3-6.6 mm 2-4 mm in (docs/control.md; stress-ci's fifth run read
+            # 6.42 at s = 2.5). What this guards against is the end cap read as the bead
+            # (+1.86 mm mean, +16 at worst, issue 14): never more than a millimetre wide
+            assert -0.4 < r["width_mm"] - 6.0 < 1.0 and abs(r["height_mm"] - 2.0) < 0.5, r
         assert 8.0 <= r["behind_mm"] <= 25.0
     assert summary["recorded_frames"] == len({r["frame"] for r in slices})
     from cellctl.store import slice_rows  # the same slices, committed to the run database

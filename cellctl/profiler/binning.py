@@ -47,8 +47,8 @@ class CrossSection:
     sigma: float  # depth noise of one point, from the substrate bins' scatter
     h: np.ndarray  # per-point height above the substrate
     keep: np.ndarray  # per-point: survived the wild-point screen
-    # per point, with a held substrate: lower than it by more than the noise (a gap between
-    # the beads below: a drop the camera smears across, drop_guard.py); else None
+    # per point, with a held substrate: lower than it by a gap's depth (DROP_MM, or 4 sigma:
+    # a gap between the beads below, a drop the camera smears across, drop_guard.py); else None
     low: np.ndarray | None = None
 
 
