@@ -29,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
 from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
@@ -59,9 +60,11 @@ def calibrate(sensor: str, tmp: Path) -> Path:
         rc = calibrate_beads(ref, cal, settings, ("gain",))
     if rc != 0:
         raise SystemExit(f"cellctl calibrate beads failed for {sensor}: exit {rc}")
-    kept = next((ln.split()[1] for ln in printed.getvalue().splitlines() if "<- kept" in ln), "?")
-    fit = [ln.strip() for ln in printed.getvalue().splitlines() if ln.strip().startswith("width =")]
-    print(f"  {sensor}: calibrated on 12 reference beads, profiler.shape {kept}; {fit[0] if fit else ''}")
+    made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
+    w, a = made["sensor"]["width"], made["sensor"]["area"]
+    print(f"  {sensor}: calibrated on 12 reference beads, profiler.shape {made['shape']}; width "
+          f"{w['offset_mm']:+.4f} mm + {w['gain']:.4f} x measured, area {a['offset_mm2']:+.4f} "
+          f"mm^2 + {a['gain']:.4f} x measured")
     return cal
 
 

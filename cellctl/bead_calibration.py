@@ -20,7 +20,14 @@ from cellctl.config.explain import read_yaml
 from cellctl.inputs import InputError, expand_paths, load_frame
 from cellctl.profiler.frame import slice_geometry
 from cellctl.profiler.params import ProfilerParams
-from cellctl.profiler.sensor import AreaTerms, SensorParams, SensorTerms, SensorView, view_of
+from cellctl.profiler.sensor import (
+    AreaTerms,
+    SensorParams,
+    SensorTerms,
+    SensorView,
+    corrected_area,
+    view_of,
+)
 
 WIDTH_RANGE_MM = (1.0, 30.0)
 HEIGHT_RANGE_MM = (0.2, 20.0)
@@ -207,12 +214,9 @@ def area_residuals(beads: list[MeasuredBead], sensor: SensorParams) -> np.ndarra
         return np.array([])
     out = []
     for b in beads:
-        if sensor.area.identity:
-            rw = sensor.width.apply(b.width_mm, b.view) / b.width_mm
-            rh = sensor.height.apply(b.height_mm, b.view) / b.height_mm
-            a = b.area_mm2 * rw * rh
-        else:
-            a = sensor.area.apply(b.area_mm2)
+        rw = sensor.width.apply(b.width_mm, b.view) / b.width_mm
+        rh = sensor.height.apply(b.height_mm, b.view) / b.height_mm
+        a = corrected_area(sensor, b.area_mm2, rw, rh)
         out.append(100.0 * (a - b.ref.area_mm2) / b.ref.area_mm2)
     return np.array(out)
 

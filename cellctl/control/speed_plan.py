@@ -24,6 +24,7 @@ Pure arithmetic, no I/O; a query costs a window of a few hundred samples.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,11 +47,11 @@ class BeadPlan:
     xy: np.ndarray
     v: np.ndarray
 
-    @property
+    @functools.cached_property  # (asked every control tick)
     def cruise_mm_s(self) -> float:
         return float(self.v.max()) if self.v.size else 0.0
 
-    @property
+    @functools.cached_property
     def cruise_index(self) -> int:
         """The first sample at STRAIGHT of the cruise speed: the start's ramp ends there."""
         return int(np.argmax(self.v >= STRAIGHT * self.cruise_mm_s)) if self.v.size else 0

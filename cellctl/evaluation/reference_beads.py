@@ -28,7 +28,13 @@ from cellctl.config.schema import CameraSection
 from cellctl.link.motion import TOOL_DOWN
 from cellctl.sim.depth_render import write_frame_npz
 from cellctl.sim.heightmap import HeightMap, deposit_bead
-from devices.fake_camera import fake_intrinsics, footprint_margin_mm, frame_sensor_for
+from cellctl.sim.process import AREA_FACTOR
+from devices.fake_camera import (
+    FrameSensor,
+    fake_intrinsics,
+    footprint_margin_mm,
+    frame_sensor_for,
+)
 
 # the simulated cell's material and print height (cellctl.sim.cell.cell_job: 6 x 2 mm beads,
 # layers of 2 mm); reference beads span what the cell lays, and some more either way
@@ -40,33 +46,35 @@ RASTER_MM = 0.1
 
 
 @dataclass(frozen=True)
-class ReferenceBead:
+class ReferenceCase:
     width_mm: float
     height_mm: float
     seed: int  # its patch of the plate (the stereo texture) and the frame's noise
 
     @property
     def area_mm2(self) -> float:
-        """The section laid (a parabola's 2/3 of width x height): what weighing a length of
+        """The section laid (the shape's share of width x height): what weighing a length of
         the bead gives (mass / (density x length))."""
-        return 2.0 / 3.0 * self.width_mm * self.height_mm
+        return AREA_FACTOR[SHAPE] * self.width_mm * self.height_mm
 
 
-def reference_beads(count: int = 12, seed: int = 7) -> list[ReferenceBead]:
+def reference_beads(count: int = 12, seed: int = 7) -> list[ReferenceCase]:
     """`count` beads, width and aspect drawn uniformly (deterministic in the seed)."""
     gen = np.random.default_rng(seed)
     out = []
     for _ in range(count):
         width = float(gen.uniform(*WIDTH_MM))
         height = width / float(gen.uniform(*ASPECT))
-        out.append(ReferenceBead(round(width, 2), round(height, 2), int(gen.integers(2**31))))
+        out.append(ReferenceCase(round(width, 2), round(height, 2), int(gen.integers(2**31))))
     return out
 
 
-def render_reference(camera: CameraSection, bead: ReferenceBead
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """(depth uint16, K, T_world_camera, depth scale) of one bead laid along world y, the tool
-    above its middle at the print height, pointing down, as the cell's camera sees it."""
+def render_reference(camera: CameraSection, bead: ReferenceCase,
+                     sensor: FrameSensor | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """(depth uint16, T_world_camera, depth scale) of one bead laid along world y, the tool
+    above its middle at the print height, pointing down, as the cell's camera sees it.
+    `sensor`: the camera's frame sensor, made once for many beads (a stereo pair's texture
+    and matcher take a while to build)."""
     rng = np.random.default_rng(bead.seed)
     x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))
     reach = footprint_margin_mm(camera)
@@ -74,19 +82,20 @@ def render_reference(camera: CameraSection, bead: ReferenceBead
     path = np.array([[x0, y0 - reach], [x0, y0 + reach]])
     deposit_bead(hm, path, 0.0, 2.0 * reach, 0.0, bead.width_mm, bead.height_mm, SHAPE)
     T = CameraMount(camera).uncorrected(np.array([x0, y0, STAND_OFF_MM]), TOOL_DOWN)
-    sensor = frame_sensor_for(camera)
-    return sensor.frame(hm, T, rng), fake_intrinsics(camera), T, sensor.depth_scale_m
+    sensor = sensor or frame_sensor_for(camera)
+    return sensor.frame(hm, T, rng), T, sensor.depth_scale_m
 
 
-def write_reference(camera: CameraSection, beads: list[ReferenceBead], out_dir: str | Path
+def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: str | Path
                     ) -> Path:
     """One frame per bead (bead01.npz, ...) and REFERENCE.yaml in `out_dir`; returns the
     YAML's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     entries = []
+    sensor, K = frame_sensor_for(camera), fake_intrinsics(camera)
     for i, bead in enumerate(beads, 1):
-        depth, K, T, scale = render_reference(camera, bead)
+        depth, T, scale = render_reference(camera, bead, sensor)
         name = f"bead{i:02d}.npz"
         write_frame_npz(out / name, depth, K, T, depth_scale=scale,
                         travel_dir=np.array([0.0, 1.0]))

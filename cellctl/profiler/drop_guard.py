@@ -10,12 +10,11 @@ layer-0 foot there is no drop (the substrate meets the flank), so nothing change
 
 The guard takes those bins out of the fit: bins within `guard_mm` of a point that lies a
 gap's depth below the held substrate (`CrossSection.low`: binning.DROP_MM), themselves above
-it. The low bins stay: they say
-where the bead is not, and without them a stereo frame's fit ran out over the gap (layer 1
-through the stereo camera: +1.2 mm on one slice in nine; a smeared point just inside the
-edge that reads low costs 0.02-0.05 mm instead). The learnt or pinned
-cross-section family then places the edge from the flank the camera saw cleanly, as it does
-on the side a neighbour hides. `guard_mm` is the camera's smear, `profiler.sensor.smear_px`,
+it. The low bins stay: they say where the bead is not, and without them a stereo frame's fit
+ran out over the gap (layer 1 through the stereo camera: +1.2 mm on one slice in nine; a
+smeared point just inside the edge that reads low costs 0.02-0.05 mm instead). The learnt or
+pinned cross-section family then places the edge from the flank the camera saw cleanly, as
+it does on the side a neighbour hides. `guard_mm` is the camera's smear, `profiler.sensor.smear_px`,
 at the slice's distance (profile_frame converts it).
 """
 

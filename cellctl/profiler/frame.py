@@ -320,7 +320,9 @@ def profile_frame(
     points, y_mm = got
     # profile_slice pivots its de-yaw on y_mm, so the points' y must share its origin.
     points[:, 1] += y_mm
-    view = view_of(T, geometry.along, geometry.origin) if geometry is not None else None
+    # the view (geometry is set here whenever either needs it): for the guard and the correction
+    view = (view_of(T, geometry.along, geometry.origin)
+            if geometry is not None and (guarded or not sensor.identity) else None)
     guard = sensor.guard_mm(K, view.distance_mm) if guarded and view is not None else 0.0
     prof = profile_slice(points, params, shape=shape, previous=previous, y_mm=y_mm,
                          neighbour_hint_mm=neighbour_hint_mm, substrate_z_mm=substrate_z_mm,

@@ -135,18 +135,24 @@ the record of the raw reading, and the next slice's warm start (`raw_previous`).
                                    "right_edge_mm": profile.right_edge_mm}
     profile.width_mm, profile.height_mm = w, h
     if profile.area_mm2 is not None:
-        raw_area = profile.area_mm2
-        profile.area_mm2 = (sensor.area.apply(raw_area) if not sensor.area.identity
-                            else raw_area * rw * rh)
-        if not profile.area_mm2 > 0.0:  # a fit extrapolated past its beads: the ratios
-            profile.area_mm2 = raw_area * rw * rh
-        profile.extra["sensor_raw"]["area_mm2"] = raw_area
+        profile.extra["sensor_raw"]["area_mm2"] = profile.area_mm2
+        profile.area_mm2 = corrected_area(sensor, profile.area_mm2, rw, rh)
     if profile.mean_height_mm is not None:
         profile.mean_height_mm *= rh
     if profile.left_edge_mm is not None and profile.right_edge_mm is not None:
         c = 0.5 * (profile.left_edge_mm + profile.right_edge_mm)
         profile.left_edge_mm, profile.right_edge_mm = c - 0.5 * w, c + 0.5 * w
     return profile
+
+
+def corrected_area(sensor: SensorParams, raw_area: float, rw: float, rh: float) -> float:
+    """The area's own terms where fitted (and positive), else the raw area times the width
+    and height ratios rw, rh: the one rule the correction and the calibration's residuals use."""
+    if not sensor.area.identity:
+        area = sensor.area.apply(raw_area)
+        if area > 0.0:  # else a fit extrapolated past its beads: the ratios
+            return area
+    return raw_area * rw * rh
 
 
 def raw_previous(previous):

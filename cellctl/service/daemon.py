@@ -29,7 +29,7 @@ from typing import Any
 from cellctl.capture.service import CaptureService
 from cellctl.config.errors import ConfigError
 from cellctl.config.schema import Settings
-from cellctl.control.flow import FlowController
+from cellctl.control.flow import ControllerParams, FlowController
 from cellctl.control.loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.control.slices import controller_params
 from cellctl.control.speed_plan import SpeedPlan
@@ -119,13 +119,12 @@ class CellDaemon:
         if store is not None:
             self.faults.subscribe(store_listener(store))
 
-    def _planned_speed(self) -> PlannedSpeed | None:
+    def _planned_speed(self, p: ControllerParams) -> PlannedSpeed | None:
         """The loop's look at the plan: the speed planned where the newest pose is, a dead
         time and the led lag ahead (what the feedforward aims for: docs/control.md)."""
         if self.plan is None or not self.settings.control.plan_ahead:
             return None
         plan = SpeedPlan.from_trajectory(self.plan)
-        p = controller_params(self.settings)
         lead = p.dead_time_s + p.lag_s / max(p.advance, 1.0)
 
         def planned(bead_id: int | None, speed_mm_s: float) -> float | None:
@@ -141,7 +140,8 @@ class CellDaemon:
         def speed() -> tuple[float, float] | None:
             return pose_speed() if self.clock.ready else None
 
-        loop = ControlLoop(FlowController(controller_params(self.settings)), actuator,
+        params = controller_params(self.settings)
+        loop = ControlLoop(FlowController(params), actuator,
                            self.faults, speed, rate_hz=c.rate_hz,
                            spacing_mm=self.settings.capture.spacing_mm,
                            stale_slices=c.stale_slices, min_stale_s=c.stale_min_s,
@@ -150,7 +150,7 @@ class CellDaemon:
                            start_gate=StartGate(c.start_ready, c.start_max_wait_s,
                                                 c.start_go_lead_s),
                            retract=(c.retract_level, c.retract_s),
-                           planned=self._planned_speed())
+                           planned=self._planned_speed(params))
         self.link.gates_bead_starts = c.start_wait  # the loop answers BEAD_GO
         self.feedback.attach(loop)
         step_done = loop.after_step
