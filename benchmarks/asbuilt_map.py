@@ -7,14 +7,22 @@
 2. The simulated cell, nominal and underfill, with `asbuilt.enabled: true`, through the model
    camera and the stereo camera: per layer, the map against the true surface
    (truth/layer-N.npz: what the scene painted) over the cells beads cover whole (targets: RMS
-   <= 0.1 mm model, <= 0.25 mm stereo), with the cells they cover in part (a bead's foot, the
-   walls between layer-1 beads: no one height describes such a cell) beside it; and the share
-   of the planned bead cells the map saw (>= 98 %).
+   <= 0.1 mm model, <= 0.25 mm stereo), with the cells they cover in part or that hold a wall
+   (a bead's foot, an end cap standing on the layer below, the steps between layer-1 beads:
+   no one height describes such a cell; asbuilt/truth.py WALL_MM) beside it; and the share of
+   the planned bead cells the map saw (>= 98 %).
 3. The groove: underfill's third bead is laid 1.5 mm off the pitch the part was designed
    with; the deviation map (as built minus the design) shows it as an underfilled region,
    where it is, on layer 0 and on layer 1.
+4. The next layer corrected from the map (control.layer_from_map): the part as laid (the
+   truth) against the design, per layer, with the correction off (the slices' crests only),
+   on, and on with control.map_under_weight 3 (stock to machine), on nominal and underfill
+   through the model camera: whole-layer RMS, the bead ends, the area under and over the
+   design by more than asbuilt.tolerance_mm, and the groove (the cells beside the off-pitch
+   bead that layer 0 left more than the tolerance low) on each layer.
 The frame-to-valve p99 with fusion on: benchmarks/daemon_latency.py --set asbuilt.enabled=true.
-Run: .venv/bin/python benchmarks/asbuilt_map.py [--sensors model,stereo]   (about 3 minutes)
+Run: .venv/bin/python benchmarks/asbuilt_map.py [--sensors model,stereo] [--skip-next-layer]
+(about 3 minutes, 6 more for the next layer)
 """
 
 from __future__ import annotations
@@ -84,8 +92,8 @@ def fusion_speed() -> None:
 
 
 def cell_runs(sensors: list[str], tmp: Path) -> None:
-    print("| camera | scenario | layer | whole cells RMS / mean / max mm | part cells RMS mm "
-          "(share) | planned cells seen | fusion ms p50 / p99 | frame-valve p99 ms |")
+    print("| camera | scenario | layer | whole cells RMS / mean / max mm | part and wall cells "
+          "RMS mm (share) | planned cells seen | fusion ms p50 / p99 | frame-valve p99 ms |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     grooves = {}
     for sensor in sensors:
@@ -136,15 +144,110 @@ def _groove(out: Path, run_id: int, tolerance_mm: float) -> list[str]:
     return lines
 
 
+NEXT_LAYER = {"off": ["control.layer_from_map=false"], "on": [],
+              "on, under x3": ["control.map_under_weight=3"]}
+
+
+def next_layer(tmp: Path) -> None:
+    """The part as laid against the design, with and without the map's next-layer factors."""
+    from cellctl.asbuilt.grid import LayerGrid
+    from cellctl.asbuilt.plan import planned_surfaces
+    from cellctl.link.motion import plan_job
+    from cellctl.sim.cell import cell_job
+
+    design = plan_job(cell_job(0.0))
+    print("| scenario | next layer | layer | RMS mm | ends RMS / mean mm | under / over area "
+          "mm² | groove mean / min mm |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    scores: dict[tuple[str, str], dict[int, dict[str, float]]] = {}
+    for scenario in ("nominal", "underfill"):
+        groove = None
+        for name, extra in NEXT_LAYER.items():
+            settings = load_settings(None, ["logging.level=error", "asbuilt.enabled=true",
+                                            *extra])
+            out = tmp / f"next-{scenario}-{name.replace(' ', '').replace(',', '-')}"
+            asyncio.run(simulate(settings, scenario, db_path=out / "runs.sqlite",
+                                 truth_dir=out / "truth"))
+            tol = settings.asbuilt.tolerance_mm
+            scores[scenario, name] = {}
+            for layer in (0, 1):
+                truth = LayerGrid.load(out / "truth" / f"layer-{layer}.npz")
+                dev = truth.height - planned_surfaces(design, truth, [layer])[layer]
+                if groove is None:  # layer 0 of the first run: beside the off-pitch bead
+                    groove = _world_mask(truth, dev < -tol, (9.0, 14.0, 5.0, 45.0))
+                r = _laid_vs_design(dev, truth, design, tol, groove(truth))
+                scores[scenario, name][layer] = r
+                print(f"| {scenario} | {name} | {layer} | {r['rms']:.3f} | {r['ends_rms']:.2f} "
+                      f"/ {r['ends_mean']:+.2f} | {r['under']:.0f} / {r['over']:.0f} | "
+                      + (f"{r['groove_mean']:+.2f} / {r['groove_min']:+.2f} |"
+                         if scenario == "underfill" else "- |"))
+    for scenario in ("nominal", "underfill"):
+        off, on = scores[scenario, "off"][1], scores[scenario, "on"][1]
+        check(f"{scenario}: layer 1 laid nearer the design with the map's factors",
+              on["rms"] < off["rms"], f"RMS {off['rms']:.3f} -> {on['rms']:.3f} mm")
+    g0 = scores["underfill", "off"][0]["groove_mean"]
+    for name in ("on", "on, under x3"):
+        g_off, g_on = (scores["underfill", n][1]["groove_mean"] for n in ("off", name))
+        check(f"underfill, {name}: the groove deepens less on layer 1",
+              g_on > g_off, f"layer 0 {g0:+.2f} mm; layer 1 {g_off:+.2f} mm off, "
+              f"{g_on:+.2f} mm {name}: {100 * (g_on - g_off) / (g0 - g_off):.0f} % of its "
+              f"deepening taken up; layer 1's groove {100 * g_on / g0:.0f} % as deep as layer 0's")
+
+
+def _world_mask(grid, mask: np.ndarray, box: tuple[float, float, float, float]):
+    """`mask` of `grid`'s cells inside the world box, as a function giving it on any grid of
+    the same cell size (the maps' grids differ from run to run and layer to layer)."""
+    xs, ys = grid.centres()
+    gx, gy = np.meshgrid(xs, ys)
+    x0, x1, y0, y1 = box
+    keep = mask & (gx > x0) & (gx < x1) & (gy > y0) & (gy < y1)
+
+    def on(other) -> np.ndarray:
+        ox, oy = other.centres()
+        j = np.rint((ox - grid.x0_mm) / grid.cell_mm).astype(int)
+        i = np.rint((oy - grid.y0_mm) / grid.cell_mm).astype(int)
+        ii, jj = np.meshgrid(i, j, indexing="ij")
+        inside = (ii >= 0) & (ii < keep.shape[0]) & (jj >= 0) & (jj < keep.shape[1])
+        out = np.zeros(other.shape, bool)
+        out[inside] = keep[ii[inside], jj[inside]]
+        return out
+
+    return on
+
+
+def _laid_vs_design(dev: np.ndarray, truth, design, tol: float, groove: np.ndarray
+                    ) -> dict[str, float]:
+    """Scores of one layer as laid minus the design: over every cell either has material,
+    at the bead ends (within a bead width of an end point), and over the groove's cells."""
+    xs, ys = truth.centres()
+    gx, gy = np.meshgrid(xs, ys)
+    ends = np.zeros(dev.shape, bool)
+    for i, bead in enumerate(design.beads):
+        for x, y in design.bead_path(i)[[0, -1], :2]:
+            ends |= np.hypot(gx - x, gy - y) < bead.width_mm
+    m = np.isfinite(dev)
+    area = truth.cell_mm**2
+    g = groove & m
+    return {"rms": float(np.sqrt(np.mean(dev[m] ** 2))),
+            "ends_rms": float(np.sqrt(np.mean(dev[m & ends] ** 2))),
+            "ends_mean": float(np.mean(dev[m & ends])),
+            "under": float((dev[m] < -tol).sum() * area), "over": float((dev[m] > tol).sum() * area),
+            "groove_mean": float(dev[g].mean()) if g.any() else float("nan"),
+            "groove_min": float(dev[g].min()) if g.any() else float("nan")}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default="model,stereo")
+    ap.add_argument("--skip-next-layer", action="store_true")
     args = ap.parse_args(argv)
     configure_logging("json", "error")
     print(f"== the as-built map, {machine()}")
     fusion_speed()
     with tempfile.TemporaryDirectory() as tmp:
         cell_runs(args.sensors.split(","), Path(tmp))
+        if not args.skip_next_layer:
+            next_layer(Path(tmp))
     return summary()
 
 

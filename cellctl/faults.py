@@ -145,6 +145,15 @@ CATALOGUE: dict[str, FaultSpec] = {
         "are in another work object than the job's points.",
         "Set control.plan_job to the job file the robot runs, in the work object its poses "
         "use; the flow is controlled on the measured speed meanwhile."),
+    "CONTROL_NO_MAP": FaultSpec(
+        "warning", "A layer is corrected from its slices only: the as-built map could not "
+        "give it factors.",
+        "control.layer_from_map is on, but at the layer's first bead there was no map of the "
+        "layer below (no frame of it was fused), or the job the robot runs is not planned "
+        "(control.plan_job), or it has no bead in that layer.",
+        "Check that asbuilt.enabled is on and the camera saw the layer below, and that "
+        "control.plan_job names the job the robot runs; the layer is corrected from the "
+        "slices' crests meanwhile (docs/asbuilt.md, the next layer)."),
     "CONTROL_START_LATE": FaultSpec(
         "warning", "A bead started before its flow was up at the nozzle.",
         "After BEAD_START the valve model did not reach control.start_ready of the bead's "

@@ -156,6 +156,8 @@ control:
   plan_ahead: true            # with the job's plan, the feedforward reads the speed planned ahead (corners)
   plan_job: null              # the job file the robot runs (cellctl simulate gives the daemon its own)
   layer_to_layer: true        # iterative learning on height, layer n -> layer n+1
+  layer_from_map: true        # ... read from the as-built map of the layer below, where there is one
+  map_under_weight: 1.0       # ... a millimetre under the design counts this much more than one over (2-4: stock to machine)
   own_area: true              # beside a neighbour: the bead's own section (after minus before), not the profiler's
   fill_correction: true       # a gap or crowding beside the bead before: the section changed there
   fill_pitch_mm: null         # the planned distance between neighbours (null: learned from the beads)

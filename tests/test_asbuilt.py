@@ -60,7 +60,7 @@ def test_exact_frames_fuse_to_the_surface_within_a_twentieth_of_a_millimetre():
     for depth, T in _frames(hm):
         f.add(depth, None, K, T, 0, roi_mm=ROI)
     g = f.layers()[0]
-    truth, cover = surface_on(g, hm.z_at)
+    truth, cover, _ = surface_on(g, hm.z_at)
     whole = cover >= 25
     assert (g.count[whole] > 0).mean() > 0.98
     seen = whole & (g.count > 0)
@@ -199,6 +199,20 @@ def test_the_truth_is_what_was_painted_on_the_maps_grid():
     grid.height, grid.count = truth.height + 0.1, np.ones(grid.shape, np.int64)
     row = map_vs_truth({0: grid}, {0: truth})[0]
     assert row["rms_mm"] == pytest.approx(0.1) and row["covered"] == 1.0
+
+
+def test_a_cell_holding_a_wall_is_scored_apart_from_the_whole_ones():
+    # one cell's true surface rises 2 mm within it (a bead's end cap on the layer below): its
+    # mean is no height the map can hold; it is scored with the part cells, not the whole
+    truth = LayerGrid.empty(0.0, 0.0, 0.5, (4, 4))
+    truth.height[:], truth.count[:], truth.span = 1.0, 25, np.zeros((4, 4))
+    truth.span[1, 1] = 2.0
+    mapped = LayerGrid(0.0, 0.0, 0.5, truth.height + 0.1, np.ones((4, 4), np.int64))
+    mapped.height[1, 1] += 1.9
+    row = map_vs_truth({0: mapped}, {0: truth})[0]
+    assert row["rms_mm"] == pytest.approx(0.1) and row["edge_rms_mm"] == pytest.approx(2.0)
+    assert row["edge_share"] == pytest.approx(1 / 16)
+    assert LayerGrid.from_bytes(truth.to_bytes()).span[1, 1] == 2.0  # truth/layer-N.npz keeps it
 
 
 def test_cellctl_asbuilt_writes_the_files_or_says_why_not(tmp_path, capsys):

@@ -4,7 +4,8 @@
 into each cell), `planned` (the layer's planned surface, mm, NaN where the plan has nothing),
 `x0_mm`, `y0_mm` (the world x, y of cell [0, 0]'s centre) and `cell_mm`; rows run along y.
 The simulated cell's truth (`truth/layer-N.npz`) is the same format; its `count` is how many of
-the cell's 0.1 mm samples carry material (25 of 25: a cell beads cover whole).
+the cell's 0.1 mm samples carry material (25 of 25: a cell beads cover whole), and it adds
+`span_mm`, how far the true surface rises within each cell (a wall where it is large).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class LayerGrid:
     height: np.ndarray  # (ny, nx) mm, NaN: never seen
     count: np.ndarray  # (ny, nx) observations
     planned: np.ndarray | None = None
+    span: np.ndarray | None = None  # the truth's: max - min of the cell's true surface, mm
 
     @classmethod
     def empty(cls, x0_mm: float, y0_mm: float, cell_mm: float, shape: tuple[int, int]) -> LayerGrid:
@@ -63,9 +65,10 @@ class LayerGrid:
         """The layer-N.npz file's bytes (what the store keeps)."""
         planned = self.planned if self.planned is not None else np.full(self.shape, np.nan)
         out = io.BytesIO()
+        extra = {} if self.span is None else {"span_mm": self.span.astype(np.float32)}
         np.savez_compressed(out, height=self.height.astype(np.float32),
                             count=self.count.astype(np.int32), planned=planned.astype(np.float32),
-                            x0_mm=self.x0_mm, y0_mm=self.y0_mm, cell_mm=self.cell_mm)
+                            x0_mm=self.x0_mm, y0_mm=self.y0_mm, cell_mm=self.cell_mm, **extra)
         return out.getvalue()
 
     @classmethod
@@ -78,4 +81,5 @@ class LayerGrid:
             planned = f["planned"].astype(np.float64)
             return cls(float(f["x0_mm"]), float(f["y0_mm"]), float(f["cell_mm"]),
                        f["height"].astype(np.float64), f["count"].astype(np.int64),
-                       planned if np.isfinite(planned).any() else None)
+                       planned if np.isfinite(planned).any() else None,
+                       f["span_mm"].astype(np.float64) if "span_mm" in f.files else None)

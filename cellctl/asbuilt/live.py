@@ -11,13 +11,16 @@ layer's last bead still add to it.
 
 from __future__ import annotations
 
+import queue
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
 from cellctl.asbuilt.fusion import HeightFusion
 from cellctl.asbuilt.grid import LayerGrid
+from cellctl.asbuilt.next_layer import LayerScales, next_layer_scales
 from cellctl.asbuilt.plan import planned_surfaces
 from cellctl.asbuilt.worker import FusionWorker
 from cellctl.config.schema import AsbuiltSection
@@ -44,6 +47,35 @@ class LiveFusion:
         self._recent: deque[tuple[float, float, float]] = deque(maxlen=RECENT_POSES)
         self._top_mm = 0.0
         self.ms: deque[float] = deque(maxlen=5000)  # per fused frame
+        # the next layer's factors from the map of the one below (next_layer.py): asked for
+        # at each layer's first bead, handed to `on_scales` (the geometry correction) in the
+        # loop when they come; `scale_params` are its gain and bounds
+        self.on_scales: Callable[[int, LayerScales | str], None] | None = None
+        self.scale_params: dict[str, float] = {}
+        self._plans: tuple[Trajectory, Trajectory] | None = None
+        self._asked: set[int] = set()
+        self._answers: queue.SimpleQueue[tuple[int, LayerScales | str]] = queue.SimpleQueue()
+        self.factors: dict[int, float | str] = {}  # per layer asked: median factor, or why none
+
+    def snapshot(self) -> dict[str, object]:
+        """For `cellctl status`: the layer being mapped, the frames fused and skipped (a busy
+        worker), the fusion's cost per frame, and each layer's next-layer factors."""
+        ms = np.asarray(self.ms) if self.ms else None
+        worker = self.fusion if isinstance(self.fusion, FusionWorker) else None
+        return {"layer": self.layer, "frames": len(self.ms) if worker is None else worker.sent,
+                "skipped": worker.skipped if worker is not None else 0,
+                "ms_p50": None if ms is None else round(float(np.percentile(ms, 50)), 2),
+                "ms_p99": None if ms is None else round(float(np.percentile(ms, 99)), 2),
+                "next_layer": dict(self.factors)}
+
+    def plans(self, design: Trajectory | None, jobs: Trajectory | None) -> None:
+        """The part as designed and the job the robot runs: with both, each layer's beads get
+        their factors from the map of the layer below."""
+        if design is None or jobs is None:
+            return
+        self._plans = design, jobs
+        if self._worker is not None:
+            self._worker.plans(design, jobs)
 
     def on_event(self, msg: Message) -> None:
         if isinstance(msg, LayerStart):
@@ -58,9 +90,37 @@ class LiveFusion:
                 else:
                     self.fusion = HeightFusion((msg.x, msg.y), **self._grid)
             self._grow(msg.position_mm)
+            if msg.layer > 0 and msg.layer not in self._asked:
+                self._ask(msg.layer)
         elif isinstance(msg, BeadEnd):
             self._grow(msg.position_mm)
             self._laying = False
+
+    def _ask(self, layer: int) -> None:
+        """Ask for `layer`'s factors. The worker answers once the frames sent before are
+        fused: at a layer's first bead the one below has been seen to its last end."""
+        self._asked.add(layer)
+        if self.on_scales is None or self._plans is None:
+            return
+        if isinstance(self.fusion, FusionWorker):
+            self.fusion.request_scales(layer, **self.scale_params)
+        else:  # in the loop: asbuilt.worker false (tests, the benchmark's one core)
+            self._answers.put((layer, next_layer_scales(self.fusion, self._plans, layer,
+                                                        **self.scale_params)))
+
+    def poll(self) -> None:
+        """Hand the answers that came to `on_scales` (called in the loop, each frame)."""
+        if self.on_scales is None:
+            return
+        answers = self._worker.scales if isinstance(self.fusion, FusionWorker) else self._answers
+        while True:
+            try:
+                layer, answer = answers.get_nowait()
+            except queue.Empty:
+                return
+            self.factors[layer] = (answer if isinstance(answer, str)
+                                   else round(float(np.median(answer.k)), 3))
+            self.on_scales(layer, answer)
 
     def _grow(self, p: tuple[float, float, float] | np.ndarray) -> None:
         x, y, z = (float(v) for v in p[:3])
@@ -71,6 +131,7 @@ class LiveFusion:
                  T_world_camera: np.ndarray | None) -> None:
         if self.fusion is None or self.layer is None or T_world_camera is None:
             return
+        self.poll()
         t0 = time.perf_counter()
         if self._laying:
             pose = self.buffer.latest()

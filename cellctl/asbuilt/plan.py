@@ -55,9 +55,10 @@ def planned_surfaces(traj: Trajectory, grid: LayerGrid, layers: list[int]
 
 
 def surface_on(grid: LayerGrid, heights: Callable[[np.ndarray, np.ndarray], np.ndarray],
-               above_mm: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """A surface z(x, y) (mm) averaged over each of `grid`'s cells (the truth's format), and
-    how many of each cell's fine samples lie above `above_mm` (k * k: a cell covered whole)."""
+               above_mm: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A surface z(x, y) (mm) averaged over each of `grid`'s cells (the truth's format), how
+    many of each cell's fine samples lie above `above_mm` (k * k: a cell covered whole), and
+    how far the surface rises within each cell (max - min of its samples, mm: a wall)."""
     hm, k = _fine(grid)
     ny, nx = hm.heights_mm.shape
     xs = hm.origin_mm[0] + hm.resolution_mm * np.arange(nx)
@@ -65,4 +66,6 @@ def surface_on(grid: LayerGrid, heights: Callable[[np.ndarray, np.ndarray], np.n
     gx, gy = np.meshgrid(xs, ys)
     z = heights(gx.ravel(), gy.ravel()).reshape(gx.shape)
     above = _cell_mean((z > above_mm).astype(float), k, grid.shape) * k * k
-    return _cell_mean(z, k, grid.shape), np.rint(above).astype(np.int64)
+    cells = z[: grid.shape[0] * k, : grid.shape[1] * k].reshape(grid.shape[0], k, grid.shape[1], k)
+    span = cells.max(axis=(1, 3)) - cells.min(axis=(1, 3))
+    return _cell_mean(z, k, grid.shape), np.rint(above).astype(np.int64), span

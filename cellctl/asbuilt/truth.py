@@ -19,6 +19,12 @@ from cellctl.sim.scene import surface_along
 
 MARGIN_MM = 10.0
 MATERIAL_MM = 0.05  # a true surface this far above the plate is material laid
+# a cell whose true surface rises more than this within it holds a wall: a bead's end cap
+# standing on the layer below, the step beside a layer-1 bead. A bead's own flank rises at
+# most 4 h / w across a cell's width (0.67 mm for 6 x 2 mm in 0.5 mm cells); a 2.5D map's one
+# height per cell cannot describe a wall, and its pixels' mean leans to the top the camera
+# sees (up to 2 mm above the cell's area mean), so such cells are scored apart
+WALL_MM = 1.0
 
 
 def truth_layers(traj: Trajectory, laid: dict[int, BeadRecord],
@@ -48,8 +54,9 @@ def truth_layers(traj: Trajectory, laid: dict[int, BeadRecord],
         if grid is None:
             n = np.ceil((hi - lo) / cell_mm).astype(int) + 1
             grid = LayerGrid.empty(float(lo[0]), float(lo[1]), cell_mm, (int(n[1]), int(n[0])))
-        height, material = surface_on(grid, hm.z_at, MATERIAL_MM)
-        out[bead.layer] = LayerGrid(grid.x0_mm, grid.y0_mm, grid.cell_mm, height, material)
+        height, material, span = surface_on(grid, hm.z_at, MATERIAL_MM)
+        out[bead.layer] = LayerGrid(grid.x0_mm, grid.y0_mm, grid.cell_mm, height, material,
+                                    span=span)
     return out
 
 
@@ -63,15 +70,18 @@ def write_truth(out_dir: str | Path, layers: dict[int, LayerGrid]) -> list[Path]
 def map_vs_truth(maps: dict[int, LayerGrid], truth: dict[int, LayerGrid]
                  ) -> dict[int, dict[str, float]]:
     """Per layer mapped, against the truth: the RMS, mean and max over the cells beads cover
-    whole (every fine sample of the cell on material), and beside it the RMS over the cells
-    they cover in part (a bead's foot, a wall: no one height describes such a cell); the
-    share of the covered cells the map saw, and of the planned bead cells (when planned)."""
+    whole (every fine sample of the cell on material, and no wall in it: WALL_MM), and beside
+    it the RMS over the cells they cover in part or that hold a wall (a bead's foot, an end cap
+    on the layer below, a step: no one height describes such a cell); the share of the
+    covered cells the map saw, and of the planned bead cells (when planned)."""
     out = {}
     for layer, m in sorted(maps.items()):
         t = truth.get(layer)
         if t is None or t.shape != m.shape or not (t.count > 0).any():
             continue
         whole = t.count >= round(t.cell_mm / FINE_MM) ** 2
+        if t.span is not None:
+            whole &= t.span <= WALL_MM
         part = (t.count > 0) & ~whole
         seen = (m.count > 0) & np.isfinite(m.height)
         e = m.height - t.height

@@ -22,6 +22,8 @@ import numpy as np
 
 from cellctl.asbuilt.fusion import HeightFusion, image_box
 from cellctl.asbuilt.grid import LayerGrid
+from cellctl.asbuilt.next_layer import LayerScales, next_layer_scales
+from cellctl.link.motion import Trajectory
 
 MAX_IN_FLIGHT = 2
 NICE = 10  # below the daemon and the devices' peers: the map never holds up the valve
@@ -42,6 +44,13 @@ class FusionWorker:
         child.close()
         self.sent = 0
         self.skipped = 0
+        # the worker's answers, read by a thread of their own: next-layer factors as they
+        # come (polled by the loop), the maps once at the end
+        self.scales: queue.SimpleQueue[tuple[int, LayerScales | str]] = queue.SimpleQueue()
+        self._maps: queue.SimpleQueue[dict[int, bytes]] = queue.SimpleQueue()
+        self._receiver = threading.Thread(target=self._recv_loop, name="asbuilt-recv",
+                                          daemon=True)
+        self._receiver.start()
         # the pipe's writes block until the worker reads (a crop is ~100 kB, the pipe's buffer
         # 64 kB): a thread of its own does them, so the loop only copies the crop
         self._queue: queue.Queue[tuple | None] = queue.Queue()
@@ -56,8 +65,30 @@ class FusionWorker:
             except (OSError, BrokenPipeError):
                 return
 
+    def _recv_loop(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError):
+                return
+            if msg[0] == "scales":
+                self.scales.put((msg[1], msg[2]))
+            elif msg[0] == "maps":
+                self._maps.put(msg[1])
+                return
+
     def start_grid(self, centre_xy_mm: tuple[float, float]) -> None:
         self._queue.put(("grid", tuple(map(float, centre_xy_mm))))
+
+    def plans(self, design: Trajectory, jobs: Trajectory) -> None:
+        """The part as designed and the job the robot runs, for the next-layer factors."""
+        self._queue.put(("plans", design, jobs))
+
+    def request_scales(self, layer: int, **params: float) -> None:
+        """Ask for `layer`'s factors from the map of the layer below, once the frames sent so
+        far are fused; the answer, (layer, LayerScales or a str saying why there are none),
+        comes on `scales`."""
+        self._queue.put(("next", layer, params))
 
     def add(self, depth: np.ndarray, depth_scale_m: float | None, K: np.ndarray,
             T_world_camera: np.ndarray, layer: int,
@@ -84,20 +115,22 @@ class FusionWorker:
             self._queue.put(("maps",))
             self._queue.put(None)
             self._sender.join(MAPS_TIMEOUT_S)
-            if not self._conn.poll(MAPS_TIMEOUT_S):
-                return {}
-            blobs = self._conn.recv()
+            blobs = self._maps.get(timeout=MAPS_TIMEOUT_S)
             return {layer: LayerGrid.from_bytes(b) for layer, b in blobs.items()}
-        except (EOFError, OSError, BrokenPipeError):
+        except queue.Empty:
             return {}
         finally:
             self.close()
 
     def close(self) -> None:
+        """Stop the worker: it ends on "stop" (or when the pipe closes), which ends the
+        receiver's read too."""
+        self._queue.put(("stop",))
         self._queue.put(None)
+        self._sender.join(timeout=5.0)
+        self._proc.join(timeout=5.0)
         with contextlib.suppress(OSError):
             self._conn.close()
-        self._proc.join(timeout=5.0)
         if self._proc.is_alive():
             self._proc.kill()
 
@@ -108,6 +141,7 @@ def _serve(conn, done, fusion: dict[str, Any], cpus: list[int] | None) -> None:
             os.sched_setaffinity(0, set(cpus))
         os.nice(NICE)
     f: HeightFusion | None = None
+    plans: tuple[Trajectory, Trajectory] | None = None
     while True:
         try:
             msg = conn.recv()
@@ -121,6 +155,13 @@ def _serve(conn, done, fusion: dict[str, Any], cpus: list[int] | None) -> None:
             _, crop, scale, K, T, layer, roi, at, shape = msg
             f.add(crop, scale, K, T, layer, roi, crop_at=at, frame_shape=shape)
             done.value += 1
+        elif msg[0] == "plans":
+            plans = msg[1], msg[2]
+        elif msg[0] == "next":
+            conn.send(("scales", msg[1], next_layer_scales(f, plans, msg[1], **msg[2])))
+        elif msg[0] == "stop":
+            return
         elif msg[0] == "maps":
-            conn.send({} if f is None else {layer: g.to_bytes() for layer, g in f.layers().items()})
+            conn.send(("maps", {} if f is None
+                       else {layer: g.to_bytes() for layer, g in f.layers().items()}))
             return

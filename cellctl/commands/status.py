@@ -107,6 +107,23 @@ def _camera(s: Mapping[str, Any]) -> str:
             + _rest(s, CAMERA_KEYS))
 
 
+ASBUILT_KEYS = {"layer", "frames", "skipped", "ms_p50", "ms_p99", "next_layer"}
+
+
+def _asbuilt(s: Mapping[str, Any]) -> str:
+    """The as-built map (asbuilt.enabled): what it fuses, what it skipped, and the next
+    layer's factors read from it."""
+    text = (f"layer {_num(s.get('layer'), 0)}: {_num(s.get('frames'), 0)} frames fused, "
+            f"{_num(s.get('skipped'), 0)} skipped (busy), {_num(s.get('ms_p50'))} / "
+            f"{_num(s.get('ms_p99'))} ms p50 / p99")
+    factors = s.get("next_layer") or {}
+    if isinstance(factors, Mapping) and factors:
+        text += "; next layer from the map: " + ", ".join(
+            f"layer {k} x{_num(v, 3)}" if isinstance(v, int | float) else f"layer {k} none ({v})"
+            for k, v in factors.items())
+    return text + _rest(s, ASBUILT_KEYS)
+
+
 SLICE_KEYS = {"bead", "bead_id", "s", "s_mm", "width", "width_mm", "height", "height_mm", "fill",
               "age", "age_s"}
 
@@ -152,6 +169,7 @@ SECTIONS: dict[str, tuple[str, Callable[[Any], str]]] = {
     "link": ("link", _link),
     "egm": ("egm", _egm),
     "camera": ("camera", _camera),
+    "asbuilt": ("as-built map", _asbuilt),
     "last_slice": ("last slice", _last_slice),
     "flow": ("flow", _flow),
     "faults": ("open faults", _faults),

@@ -377,6 +377,17 @@ class ControlSection(_Section):
                                  "null: the trend")
     layer_to_layer: bool = Field(True, description="iterative learning on height: a low "
                                  "spot in layer n raises the flow over it in layer n+1")
+    layer_from_map: bool = Field(True, description="with the as-built map on "
+                                 "(asbuilt.enabled) and a planned job (control.plan_job), "
+                                 "read the layer-to-layer factor from the map of the layer "
+                                 "below, across each bead's lane, instead of from the slices' "
+                                 "crests (docs/asbuilt.md, the next layer)")
+    map_under_weight: float = Field(1.0, ge=1.0, le=10.0, description="in the next layer's "
+                                    "factor from the map, how much more a millimetre below "
+                                    "the design counts than one above it: 1 makes the layer's "
+                                    "top nearest the design; a part printed with stock to "
+                                    "machine off (overfill is cut, underfill is scrap) wants "
+                                    "2-4, which fills grooves at the cost of overfill")
     own_area: bool = Field(True, description="beside a neighbour, learn from the bead's own "
                            "section (the surface after it minus the previous bead's "
                            "measurement of the surface before) instead of the profiler's area, "

@@ -14,6 +14,13 @@ spot gets more material, a high spot less, within [min_scale, max_scale]. Borish
 (ORNL) corrected -100 % to +50 % height deviations to within 10 % of a layer in two layers
 this way on a large-scale extruder.
 
+From the as-built map (asbuilt/next_layer.py), where it covers: the map knows all of layer n,
+not only each slice's crest, so a groove between two beads or a bead's overfilled end counts.
+Before layer n+1, each of its beads gets an area factor along its path (the one that brings
+its lane's top nearest the design, under the bead model); it replaces the slices' height term
+where it is known, and the slices' term stands wherever it is not (no map, no planned job, a
+bead off the plan).
+
 Beside the neighbour: fill (fill.py). Where the bead being laid lies further from the bead
 before it than planned (a gap) or closer (crowding), or beside a neighbour laid wide or thin,
 its section is changed there by the space that differs: found from the surface the
@@ -29,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cellctl.capture.layer_tops import LayerTops
+from cellctl.capture.nearest import NearestPoints
 from cellctl.capture.surface import SurfaceMemory
 from cellctl.config.schema import Settings
 from cellctl.control.fill import FillParams, PitchReference, fill_scale, neighbour_crest
@@ -38,6 +46,8 @@ ACROSS_MM = 0.1  # the spacing of the neighbour's surface sampled across the pat
 REFRESH_MM = 0.5  # the fill prediction is made again once the nozzle has moved this far
 CREST_WINDOW = 5  # crest readings (every REFRESH_MM of travel) a correction stands on
 RECORD_STEP = 0.02  # a fill factor that moved this much since the last record is recorded
+MAP_REACH_MM = 1.0  # a map factor further than this from the point asked for is not used
+MAP_RECORD_STEP = 0.05  # a map factor that moved this much since the last record is recorded
 
 
 @dataclass
@@ -77,9 +87,13 @@ class GeometryCorrection:
     neighbour_excess_mm2: float = 0.0
     # fill corrections as they change (cause, factor, why), for the store: drained by the owner
     corrections: list[tuple[str, float, str]] = field(default_factory=list)
+    # the layer-to-layer factors read from the as-built map, per bead id (use_map)
+    map_factors: dict[int, NearestPoints] = field(default_factory=dict)
+    map_factor: float | None = None  # the one in force (None: the slices' term is)
     _bead: _Bead | None = None
     _fill_at: tuple[float, float] | None = None
     _recorded: float = 1.0  # the fill factor last recorded
+    _map_recorded: float = 1.0  # the map factor last recorded
 
     def __post_init__(self) -> None:
         if self.params.fill is not None and self.pitch is None:
@@ -113,6 +127,35 @@ class GeometryCorrection:
         if bead.factors:
             self.neighbour_excess_mm2 = (float(np.median(bead.factors)) - 1.0) * bead.target_area
 
+    def use_map(self, layer: int, bead_id: np.ndarray, xy: np.ndarray, k: np.ndarray) -> None:
+        """Take `layer`'s factors from the map of the layer below (asbuilt/next_layer.py: per
+        sample its bead id, (x, y) mm and factor); they replace the slices' height term along
+        those beads."""
+        for bead in np.unique(bead_id):
+            on = bead_id == bead
+            points = NearestPoints()
+            points.extend(xy[on], k[on])
+            self.map_factors[int(bead)] = points
+        self.corrections.append((
+            "layer_map", float(np.median(k)),
+            f"layer {layer}: section factors from layer {layer - 1}'s as-built map along "
+            f"{len(np.unique(bead_id))} beads, median x{np.median(k):.3f} "
+            f"(x{k.min():.2f} to x{k.max():.2f})"))
+
+    def _from_map(self, at: Ahead) -> float | None:
+        """The map's factor for the bead being laid where its material lands, or None."""
+        bead = self._bead
+        points = self.map_factors.get(bead.bead_id) if bead is not None else None
+        found = points.nearest(at.x, at.y) if points is not None else None
+        k = found[1] if found is not None and found[0] <= MAP_REACH_MM else None
+        if k is not None and abs(k - self._map_recorded) >= MAP_RECORD_STEP:
+            self._map_recorded = k
+            self.corrections.append((
+                "layer_map", k, f"bead {bead.bead_id}: section x{k:.3f} at ({at.x:.1f}, "  # type: ignore[union-attr]
+                f"{at.y:.1f}) mm, from the as-built map of layer {self.current_layer - 1}"))
+        self.map_factor = k
+        return k
+
     def on_slice(self, record: dict) -> None:
         """Learn from a measured slice: its height error, for the next layer."""
         if not record.get("ok"):
@@ -128,9 +171,13 @@ class GeometryCorrection:
         the next tick reads the neighbour again)."""
         p = self.params
         scale = 1.0
+        k = None
         if self.layer_to_layer and self.current_layer > 0:
-            d = self.heights.value(self.current_layer - 1, at.x, at.y)
-            if d is not None:
+            k = self._from_map(at)
+            d = self.heights.value(self.current_layer - 1, at.x, at.y) if k is None else None
+            if k is not None:
+                scale *= k
+            elif d is not None:
                 h = self.target_height_mm
                 scale *= max(h + p.learning_gain * d, 0.0) ** 2 / h**2
         scale *= self._fill(at) if refresh or self._fill_at is None else self.fill_factor

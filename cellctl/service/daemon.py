@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.asbuilt.live import LiveFusion
+from cellctl.asbuilt.next_layer import LayerScales
 from cellctl.capture.service import CaptureService
 from cellctl.config.errors import ConfigError
 from cellctl.config.schema import Settings
@@ -112,6 +114,9 @@ class CellDaemon:
                                           keep_results=keep_results,
                                           surfaces=self.feedback.geometry.surface)
             self.capture.design = self.design
+            if (self.capture.fusion is not None and settings.control.layer_to_layer
+                    and settings.control.layer_from_map):
+                self._next_layer_from_map(self.capture.fusion)
         self.link = RobotLink(robot_cfg, self.faults, buffer=self.buffer, clock=self.clock,
                               on_event=self._on_event, on_frame=on_frame,
                               on_pose=self.capture.on_pose if self.capture else None,
@@ -134,6 +139,27 @@ class CellDaemon:
         self._shut = False
         if store is not None:
             self.faults.subscribe(store_listener(store))
+
+    def _next_layer_from_map(self, fusion: LiveFusion) -> None:
+        """Each layer's factors from the map of the one below (asbuilt/next_layer.py), into
+        the geometry correction; a layer without them is faulted and keeps the slices'."""
+        geometry = self.feedback.geometry
+        p = geometry.params
+        fusion.scale_params = {"gain": p.learning_gain, "min_scale": p.min_scale,
+                               "max_scale": p.max_scale,
+                               "under_weight": self.settings.control.map_under_weight}
+
+        def on_scales(layer: int, answer: LayerScales | str) -> None:
+            if isinstance(answer, str):
+                self.faults.raise_fault("CONTROL_NO_MAP", f"layer {layer}: {answer}",
+                                        "the layer is corrected from the slices' crests")
+                return
+            geometry.use_map(answer.layer, answer.bead_id, answer.xy, answer.k)
+            log.info("layer_from_map", layer=answer.layer, beads=len(set(answer.bead_id)),
+                     median=round(float(np.median(answer.k)), 3))
+
+        fusion.on_scales = on_scales
+        fusion.plans(self.design, self.plan)
 
     def _planned_speed(self, p: ControllerParams) -> PlannedSpeed | None:
         """The loop's look at the plan: the speed planned where the newest pose is, a dead
@@ -377,6 +403,8 @@ class CellDaemon:
             info = self.capture.camera.info if self.capture.pump is not None else None
             out["camera"] = {"model": info.model if info else None,
                              "fps": round(self._fps, 1), **snap}
+            if self.capture.fusion is not None:
+                out["asbuilt"] = self.capture.fusion.snapshot()
         fb = self.feedback
         if fb.last_slice is not None:
             s = fb.last_slice
