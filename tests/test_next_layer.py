@@ -19,7 +19,7 @@ from cellctl.control.geometry import GeometryCorrection
 from cellctl.control.slices import Ahead
 from cellctl.link.jobs import Job
 from cellctl.link.motion import TOOL_DOWN, plan_job
-from cellctl.link.protocol import BeadEnd, BeadStart
+from cellctl.link.protocol import BeadEnd, BeadStart, JobStart
 from cellctl.link.server import pose_state
 from cellctl.sim.depth_render import d405_intrinsics
 from cellctl.sim.heightmap import HeightMap, deposit_bead
@@ -248,3 +248,32 @@ def test_a_layer_without_a_map_below_is_answered_with_why_and_without_a_plan_not
     assert got == [(1, "no map of layer 0: no frame of it was fused")]
     assert live.snapshot()["next_layer"] == {1: got[0][1]}
     assert _live(frames=True, plans=False)[1] == []
+
+
+def test_a_new_job_asks_again_and_drops_the_last_jobs_factors():
+    live, got = _live(frames=True)
+    live.on_event(JobStart(0, 0, 1, "next"))
+    live.on_event(_bead_start(20, 1, 0.0, 50.0))  # the same ids, the new job's
+    live.poll()
+    assert [layer for layer, _ in got] == [1, 1]
+    g = GeometryCorrection()
+    g.use_map(1, np.array([21]), np.array([[PITCH, 25.0]]), np.array([0.8]))
+    g.new_job()
+    g.start_bead(21, 1, 6.0, 2.0)
+    assert g.scale_at(_ahead(PITCH, 25.0)) == 1.0 and g.map_factor is None
+
+
+def test_a_failure_in_the_factors_is_an_answer_not_a_dead_worker(monkeypatch):
+    fusion = HeightFusion((PITCH, 25.0), extent_mm=80.0)
+    hm = HeightMap.empty((-60, 80), (-60, 110), 0.1)
+    deposit_bead(hm, np.array([[0.0, 0.0], [0.0, 50.0]]), 0, 50, 0.0, 6.0, 2.0, "parabolic")
+    for depth, T in list(_frames(hm))[:3]:
+        fusion.add(depth, None, K, T, 0, roi_mm=ROI)
+
+    def broken(*args, **kwargs):
+        raise ValueError("a path of one point")
+
+    monkeypatch.setattr("cellctl.asbuilt.next_layer.layer_scales", broken)
+    traj = plan_job(_job())
+    answer = next_layer_scales(fusion, (traj, traj), 1)
+    assert answer == "the factors could not be computed (ValueError: a path of one point)"

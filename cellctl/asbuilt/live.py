@@ -26,7 +26,7 @@ from cellctl.asbuilt.worker import FusionWorker
 from cellctl.config.schema import AsbuiltSection
 from cellctl.link.motion import Trajectory
 from cellctl.link.pose_buffer import PoseBuffer
-from cellctl.link.protocol import BeadEnd, BeadStart, LayerStart, Message
+from cellctl.link.protocol import BeadEnd, BeadStart, JobStart, LayerStart, Message
 
 RECENT_POSES = 90  # a second of frames at 90 fps: ~25 mm of path at 25 mm/s
 
@@ -62,7 +62,8 @@ class LiveFusion:
         worker), the fusion's cost per frame, and each layer's next-layer factors."""
         ms = np.asarray(self.ms) if self.ms else None
         worker = self.fusion if isinstance(self.fusion, FusionWorker) else None
-        return {"layer": self.layer, "frames": len(self.ms) if worker is None else worker.sent,
+        fused = self.fusion.frames if isinstance(self.fusion, HeightFusion) else 0
+        return {"layer": self.layer, "frames": fused if worker is None else worker.sent,
                 "skipped": worker.skipped if worker is not None else 0,
                 "ms_p50": None if ms is None else round(float(np.percentile(ms, 50)), 2),
                 "ms_p99": None if ms is None else round(float(np.percentile(ms, 99)), 2),
@@ -78,7 +79,9 @@ class LiveFusion:
             self._worker.plans(design, jobs)
 
     def on_event(self, msg: Message) -> None:
-        if isinstance(msg, LayerStart):
+        if isinstance(msg, JobStart):  # a new job's layers are asked for again
+            self._asked.clear()
+        elif isinstance(msg, LayerStart):
             self.layer = msg.layer
         elif isinstance(msg, BeadStart):
             self.layer = msg.layer

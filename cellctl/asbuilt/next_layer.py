@@ -175,9 +175,12 @@ def next_layer_scales(fusion: HeightFusion | None,
     below = (fusion.layers() if fusion is not None else {}).get(layer - 1)
     if below is None:
         return f"no map of layer {layer - 1}: no frame of it was fused"
-    planned = planned_surfaces(design, below, [layer - 1, layer])
-    grid = LayerGrid(below.x0_mm, below.y0_mm, below.cell_mm, below.height, below.count,
-                     planned[layer - 1])
-    scales = layer_scales(grid, planned[layer], jobs, layer, **params)
+    try:
+        planned = planned_surfaces(design, below, [layer - 1, layer])
+        grid = LayerGrid(below.x0_mm, below.y0_mm, below.cell_mm, below.height, below.count,
+                         planned[layer - 1])
+        scales = layer_scales(grid, planned[layer], jobs, layer, **params)
+    except Exception as exc:  # noqa: BLE001 - a bug here must not take the map down with it
+        return f"the factors could not be computed ({type(exc).__name__}: {exc})"
     return (scales if scales is not None
             else f"the map of layer {layer - 1} saw none of layer {layer}'s paths")

@@ -127,6 +127,11 @@ class GeometryCorrection:
         if bead.factors:
             self.neighbour_excess_mm2 = (float(np.median(bead.factors)) - 1.0) * bead.target_area
 
+    def new_job(self) -> None:
+        """JOB_START: the map's factors were for the last job's beads (ids repeat)."""
+        self.map_factors.clear()
+        self.map_factor = None
+
     def use_map(self, layer: int, bead_id: np.ndarray, xy: np.ndarray, k: np.ndarray) -> None:
         """Take `layer`'s factors from the map of the layer below (asbuilt/next_layer.py: per
         sample its bead id, (x, y) mm and factor); they replace the slices' height term along

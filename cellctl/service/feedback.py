@@ -92,8 +92,10 @@ class Feedback:
             self.geometry.end_bead()
             if self.store is not None:
                 self.store.end_bead(msg.bead_id, now)
-        elif self.store is not None and isinstance(msg, JobStart):
-            self.store.start_job(msg.name, now)
+        elif isinstance(msg, JobStart):
+            self.geometry.new_job()
+            if self.store is not None:
+                self.store.start_job(msg.name, now)
         elif self.store is not None and isinstance(msg, JobEnd):
             self.store.end_job(now)
         elif self.store is not None and isinstance(msg, LayerStart):
