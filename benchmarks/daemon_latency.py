@@ -18,7 +18,8 @@ daemon's latency measures its time-sharing with the simulation.
 With `--set asbuilt.enabled=true` the as-built map is fused too, its worker process on the
 simulated cell's CPUs (on a cell PC: a core of its own). Target: p99 <= 10 ms. Also printed:
 the part before profiling (arrival to the frame being taken: the pose wait and the queue),
-and the machine's noise floor.
+where the rest goes per run (the frame's slices measured and handed on, the control step's
+write request sent, its answer in: Feedback.latency_stages), and the machine's noise floor.
 Run: .venv/bin/python benchmarks/daemon_latency.py [--runs N] [--shared-runs N] [--set K=V]
 """
 
@@ -45,12 +46,16 @@ from cellctl.sim.cell import simulate  # noqa: E402
 SETS: list[str] = []  # --set: e.g. asbuilt.enabled=true (the map's fusion on)
 
 
+STAGES: list[dict[str, dict[str, float]]] = []  # each run's Feedback.latency_stages
+
+
 def _run(db: Path, scenario: str, peer_cpus: set[int] | None) -> tuple[np.ndarray, np.ndarray]:
     settings = load_settings(None, ["logging.level=error", "camera.fake.render_priority=idle",
                                     *SETS, *([f"asbuilt.worker_cpus={sorted(peer_cpus)}"]
                                              if peer_cpus else [])])
     gc.collect()
     result = asyncio.run(simulate(settings, scenario, db_path=db, peer_cpus=peer_cpus))
+    STAGES.append(result.latency_stages_ms)
     con = sqlite3.connect(db)
     try:
         rows = np.array(con.execute(
@@ -85,6 +90,9 @@ def _runs(label: str, n: int, scenario: str, peer_cpus: set[int] | None,
         total.append(t)
         per_run.append(float(np.percentile(t, 99)))
         print(_line(f"{label} run {i + 1} to the write", t))
+        print("    where it goes (ms from arrival, p50 / p90 / p99): " + "; ".join(
+            f"{stage} {v['p50']:.2f} / {v['p90']:.2f} / {v['p99']:.2f}"
+            for stage, v in STAGES[-1].items()))
     return np.concatenate(before), np.concatenate(total), per_run
 
 

@@ -144,6 +144,7 @@ class ControlLoop:
         self._bead_start_t: float | None = None
         self._written: float | None = None
         self._written_t = 0.0
+        self.write_started_t: float | None = None  # the last write's request (latency stages)
 
     # --- inputs -----------------------------------------------------------------------------
 
@@ -335,6 +336,7 @@ class ControlLoop:
 
     async def _write(self, u: float, now: float) -> bool:
         """True when the actuator took the value."""
+        self.write_started_t = self.clock()
         try:
             # a timeout scope, not wait_for: wait_for (3.11) runs the write in a task of its
             # own, so the request left a loop turn later, after whatever else was ready

@@ -59,6 +59,10 @@ class Feedback:
         self.gap_marks = 0
         self._waiting: list[tuple[int, int, float]] = []  # (bead, index, frame arrival)
         self.latencies_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)  # the last slices', to the write
+        # where that time goes, per step that wrote after slices (ms from the frame's
+        # arrival): the frame measured, the write's request sent, the write done
+        self.latency_stages_ms: deque[tuple[float, float, float]] = deque(maxlen=LATENCY_WINDOW)
+        self._processed_t: float | None = None
         self._step_task: asyncio.Task | None = None
 
     def attach(self, loop: ControlLoop) -> None:
@@ -135,6 +139,8 @@ class Feedback:
         rather than at the next tick. In a task of its own: the capture path never waits on
         a device (a valve that stops answering holds the step for its write timeout), and
         while one such step is still writing, the next slice waits for the tick."""
+        if self._waiting:
+            self._processed_t = self.now()
         if self._waiting and self.loop is not None and (
                 self._step_task is None or self._step_task.done()):
             self._step_task = asyncio.create_task(self.loop.step(), name="control-step")
@@ -162,6 +168,7 @@ class Feedback:
         """The step that followed a slice wrote its correction (or found none to write):
         stamp those slices with their latency; commit the controller's new corrections."""
         if self._waiting:
+            self._stages(t_done, wrote)
             for bead_id, index, arrival in self._waiting:
                 latency = (t_done - arrival) * 1e3
                 self.latencies_ms.append(latency)
@@ -179,6 +186,24 @@ class Feedback:
                 for c in loop.controller.corrections:
                     self.store.add_correction(c.t, c.cause, c.gain_estimate, c.detail)
             loop.controller.corrections.clear()  # the store has them: a daemon runs for days
+
+    def _stages(self, t_done: float, wrote: bool) -> None:
+        arrival = self._waiting[0][2]
+        sent = self.loop.write_started_t if self.loop is not None else None
+        if not wrote or sent is None or self._processed_t is None or sent < self._processed_t:
+            return
+        self.latency_stages_ms.append(tuple(round((t - arrival) * 1e3, 3) for t in (
+            self._processed_t, sent, t_done)))
+
+    def latency_stages(self) -> dict[str, dict[str, float]]:
+        """Percentiles of the frame-to-valve stages: `measured` (the frame's slices profiled
+        and handed on), `sent` (the control step's write request out), `written` (its answer
+        in), each in ms from the frame's arrival."""
+        if not self.latency_stages_ms:
+            return {}
+        a = np.asarray(self.latency_stages_ms)
+        return {name: {f"p{q}": round(float(np.percentile(a[:, i], q)), 2) for q in (50, 90, 99)}
+                for i, name in enumerate(("measured", "sent", "written"))}
 
     def latency_p99_ms(self) -> float | None:
         return float(np.percentile(self.latencies_ms, 99)) if self.latencies_ms else None

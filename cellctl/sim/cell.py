@@ -85,6 +85,8 @@ class CellResult:
     width_max_abs_error_mm: float = math.nan
     faults: dict[str, int] = field(default_factory=dict)
     latency_p99_ms: float = math.nan
+    # where the frame-to-valve time goes (Feedback.latency_stages): measured, sent, written
+    latency_stages_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     wall_s: float = 0.0
     run_db: str = ""
     run_id: int | None = None
@@ -109,6 +111,7 @@ class CellResult:
     map_vs_truth: dict[int, dict[str, float]] = field(default_factory=dict)
     fusion_ms_p50: float = math.nan  # per frame fused into the map
     fusion_ms_p99: float = math.nan
+    fusion_skipped: int = 0  # frames a busy fusion worker skipped
 
     def summary(self) -> dict[str, Any]:
         def r(v: float) -> float | None:
@@ -133,6 +136,7 @@ class CellResult:
                                          if self.end_slice_errors_mm.size else None),
                 "egm_poses": self.egm_poses,
                 "fusion_ms_p50": r(self.fusion_ms_p50), "fusion_ms_p99": r(self.fusion_ms_p99),
+                "fusion_skipped": self.fusion_skipped, "latency_stages_ms": self.latency_stages_ms,
                 "map_vs_truth": {str(k): {n: r(v) for n, v in d.items()}
                                  for k, d in self.map_vs_truth.items()}}
 
@@ -320,6 +324,7 @@ async def simulate(settings: Settings, scenario: str, *, closed_loop: bool = Tru
     if fused is not None and fused.ms:
         result.fusion_ms_p50, result.fusion_ms_p99 = (
             float(v) for v in np.percentile(np.asarray(fused.ms), [50, 99]))
+        result.fusion_skipped = int(fused.snapshot()["skipped"])
     return result
 
 
@@ -397,5 +402,6 @@ def _score(scenario: str, closed_loop: bool, traj: Trajectory, beads: dict[int, 
         height_rms_error_mm=float(np.sqrt(np.nanmean(h**2))),
         width_max_abs_error_mm=float(np.nanmax(np.abs(w))),
         faults=dict(daemon.faults.counts), latency_p99_ms=math.nan if p99 is None else p99,
+        latency_stages_ms=daemon.feedback.latency_stages(),
         wall_s=time.monotonic() - wall0, run_db=str(store.path),
         run_id=store.run_id, egm_poses=daemon.egm.metrics.poses if daemon.egm else None)
