@@ -286,3 +286,16 @@ def test_across_a_pose_hole_at_a_blended_corner_the_length_is_within_half_a_mill
             chord_errors.append(chord - float(s[-1]))
     assert -0.3 < min(errors) and max(errors) < 0.5, (min(errors), max(errors))
     assert min(chord_errors) < -3.0  # what the chord alone gave
+
+
+def test_a_bead_end_placed_where_the_last_pose_stood_is_a_zero_length_step_not_a_crash() -> None:
+    # the tool stood at the end: BEAD_END's position is the last pose's, so the placed vertex
+    # adds a segment of no length (a scenario run divided by it at the bead's last mark)
+    track = BeadTrack(INFO, 100.0, 2.5)
+    t, pos = line(speed=20.0, seconds=0.5)  # 10 mm
+    marks = feed(track, t, pos)
+    track.end(float(t[-1]) + 0.1, position_mm=pos[-1].copy())
+    marks += track.new_marks()
+    assert [m.index for m in marks] == list(range(5))  # 0, 2.5, ... 10
+    np.testing.assert_allclose(marks[-1].position_mm, [0.0, 10.0, 2.0], atol=1e-9)
+    assert track.point_at(10.0)[0][1] == pytest.approx(10.0)

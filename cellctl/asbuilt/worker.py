@@ -44,6 +44,7 @@ class FusionWorker:
         child.close()
         self.sent = 0
         self.skipped = 0
+        self._closed = False
         # the worker's answers, read by a thread of their own: next-layer factors as they
         # come (polled by the loop), the maps once at the end
         self.scales: queue.SimpleQueue[tuple[int, LayerScales | str]] = queue.SimpleQueue()
@@ -94,7 +95,8 @@ class FusionWorker:
             T_world_camera: np.ndarray, layer: int,
             roi_mm: tuple[float, float, float, float, float, float]) -> bool:
         """Send the frame's pixels that can see `roi_mm`; False when skipped (busy)."""
-        if self.sent - self._done.value >= MAX_IN_FLIGHT or not self._proc.is_alive():
+        if self._closed or self.sent - self._done.value >= MAX_IN_FLIGHT \
+                or not self._proc.is_alive():
             self.skipped += 1
             return False
         box = image_box(roi_mm, K, np.asarray(T_world_camera, float), depth.shape)
@@ -123,8 +125,13 @@ class FusionWorker:
             self.close()
 
     def close(self) -> None:
-        """Stop the worker: it ends on "stop" (or when the pipe closes), which ends the
-        receiver's read too."""
+        """Stop the worker and release everything it holds: it ends on "stop", or when the
+        pipe closes (a worker that never reads again); the receiver's read ends with it. The
+        process's own pipes are closed here, not left to the garbage collector (a busy
+        machine's collector runs late: the suite counts them as leaked)."""
+        if self._closed:
+            return
+        self._closed = True
         self._queue.put(("stop",))
         self._queue.put(None)
         self._sender.join(timeout=5.0)
@@ -133,6 +140,10 @@ class FusionWorker:
             self._conn.close()
         if self._proc.is_alive():
             self._proc.kill()
+            self._proc.join(timeout=5.0)
+        self._receiver.join(timeout=5.0)
+        with contextlib.suppress(ValueError):  # still running after a kill: left to the OS
+            self._proc.close()
 
 
 def _serve(conn, done, fusion: dict[str, Any], cpus: list[int] | None) -> None:

@@ -264,7 +264,8 @@ class BeadTrack:
         """Position, robot time and segment index at arc length `s_mm` (within the path)."""
         s = self._s
         i = min(max(bisect.bisect_right(s, s_mm) - 1, 0), len(s) - 2)
-        u = (s_mm - s[i]) / (s[i + 1] - s[i])
+        ds = s[i + 1] - s[i]  # 0 where an event placed a vertex on the last pose (the tool
+        u = (s_mm - s[i]) / ds if ds > 0 else 1.0  # stood there): take the later vertex
         p = self._p[i] + u * (self._p[i + 1] - self._p[i])
         return p, self._t[i] + u * (self._t[i + 1] - self._t[i]), i
 
