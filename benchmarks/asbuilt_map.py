@@ -204,13 +204,8 @@ def _world_mask(grid, mask: np.ndarray, box: tuple[float, float, float, float]):
 
     def on(other) -> np.ndarray:
         ox, oy = other.centres()
-        j = np.rint((ox - grid.x0_mm) / grid.cell_mm).astype(int)
-        i = np.rint((oy - grid.y0_mm) / grid.cell_mm).astype(int)
-        ii, jj = np.meshgrid(i, j, indexing="ij")
-        inside = (ii >= 0) & (ii < keep.shape[0]) & (jj >= 0) & (jj < keep.shape[1])
-        out = np.zeros(other.shape, bool)
-        out[inside] = keep[ii[inside], jj[inside]]
-        return out
+        centres = np.stack(np.meshgrid(ox, oy), axis=-1)
+        return grid.sample(keep.astype(float), centres) > 0.5  # NaN (outside): False
 
     return on
 

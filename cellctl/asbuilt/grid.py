@@ -42,6 +42,17 @@ class LayerGrid:
         ny, nx = self.shape
         return self.x0_mm + self.cell_mm * np.arange(nx), self.y0_mm + self.cell_mm * np.arange(ny)
 
+    def sample(self, values: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """`values` (an array of this grid's shape) at the cell nearest each world point of
+        `xy` (..., 2) mm; NaN outside the grid."""
+        ny, nx = self.shape
+        j = np.rint((xy[..., 0] - self.x0_mm) / self.cell_mm).astype(np.int64)
+        i = np.rint((xy[..., 1] - self.y0_mm) / self.cell_mm).astype(np.int64)
+        inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        out = np.full(xy.shape[:-1], np.nan)
+        out[inside] = values[i[inside], j[inside]]
+        return out
+
     def cropped(self) -> LayerGrid:
         """The smallest grid holding every cell seen (or planned): what is stored."""
         seen = self.count > 0

@@ -36,7 +36,8 @@ from scipy.spatial import cKDTree
 from cellctl.asbuilt.fusion import HeightFusion
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.plan import planned_surfaces
-from cellctl.link.motion import Trajectory
+from cellctl.link.motion import Trajectory, path_length, points_along
+from cellctl.sim.beads import unit_section
 
 STEP_MM = 0.5  # along each bead
 ACROSS_MM = 0.25  # across it
@@ -59,33 +60,7 @@ class LayerScales:
 
 def _sample_path(path_xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every `step` of arc length along a polyline and the unit tangent at each."""
-    seg = np.diff(path_xy, axis=0)
-    lengths = np.hypot(seg[:, 0], seg[:, 1])
-    keep = lengths > 1e-9
-    seg, lengths = seg[keep], lengths[keep]
-    if not len(seg):
-        return np.empty((0, 2)), np.empty((0, 2))
-    cum = np.concatenate([[0.0], np.cumsum(lengths)])
-    s = np.arange(0.0, cum[-1] + 1e-9, step)
-    knots = np.vstack([path_xy[:1], path_xy[1:][keep]])  # the repeated vertices dropped
-    xy = np.column_stack([np.interp(s, cum, knots[:, 0]), np.interp(s, cum, knots[:, 1])])
-    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    return xy, seg[i] / lengths[i, None]
-
-
-def _sampler(grid: LayerGrid, values: np.ndarray):
-    """Nearest-cell lookup of `values` (a grid-shaped array), NaN outside the grid."""
-    ny, nx = grid.shape
-
-    def at(xy: np.ndarray) -> np.ndarray:
-        j = np.rint((xy[..., 0] - grid.x0_mm) / grid.cell_mm).astype(np.int64)
-        i = np.rint((xy[..., 1] - grid.y0_mm) / grid.cell_mm).astype(np.int64)
-        inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
-        out = np.full(xy.shape[:-1], np.nan)
-        out[inside] = values[i[inside], j[inside]]
-        return out
-
-    return at
+    return points_along(path_xy, np.arange(0.0, path_length(path_xy) + 1e-9, step))
 
 
 def best_factor(built: np.ndarray, target: np.ndarray, u: np.ndarray, width: float,
@@ -96,7 +71,7 @@ def best_factor(built: np.ndarray, target: np.ndarray, u: np.ndarray, width: flo
     centre = int(np.argmin(np.abs(u)))
     base = built[:, centre]
     r = np.sqrt(ks)[:, None, None]  # (K, 1, 1)
-    section = height * r * np.clip(1.0 - (2.0 * u[None, None, :] / (width * r)) ** 2, 0.0, None)
+    section = height * r * unit_section("parabolic", 2.0 * u[None, None, :] / (width * r))
     top = np.maximum(built[None], base[None, :, None] + section)  # (K, N, M)
     err = np.where(np.isfinite(top - target[None]), top - target[None], 0.0)
     cost = np.where(err < 0.0, under_weight, 1.0) * err**2
@@ -129,7 +104,6 @@ def layer_scales(below: LayerGrid, designed_next: np.ndarray, jobs: Trajectory, 
     planned_below = below.planned if below.planned is not None else np.full(below.shape, np.nan)
     target_grid = np.where(np.isfinite(designed_next), designed_next,
                            np.where(np.isfinite(planned_below), planned_below, np.nan))
-    height_at, target_at = _sampler(below, below.height), _sampler(below, target_grid)
     ks = np.arange(min_scale, max_scale + 0.5 * K_STEP, K_STEP)
     ids, xys, factors = [], [], []
     for n, (i, path) in enumerate(zip(index, paths, strict=True)):
@@ -144,8 +118,8 @@ def layer_scales(below: LayerGrid, designed_next: np.ndarray, jobs: Trajectory, 
         pts = xy[:, None, :] + u[None, :, None] * normal[:, None, :]  # (N, M, 2)
         _, nearest = tree.query(pts.reshape(-1, 2))
         lane = (owner[nearest] == n).reshape(pts.shape[:2])
-        built = np.where(lane, height_at(pts), np.nan)
-        target = np.where(lane, target_at(pts), np.nan)
+        built = np.where(lane, below.sample(below.height, pts), np.nan)
+        target = np.where(lane, below.sample(target_grid, pts), np.nan)
         centre = int(np.argmin(np.abs(u)))
         seen = np.isfinite(built[:, centre])
         if not seen.any():

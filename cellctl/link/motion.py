@@ -231,6 +231,29 @@ class Trajectory:
         return next(p.move.points for p in self.profiles if p.move.bead == index)
 
 
+def points_along(path: np.ndarray, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a polyline (N, D) at arc lengths `s_mm` (clamped to its ends) and the unit
+    direction of the segment each lies on; repeated vertices (no length) are skipped."""
+    path = np.asarray(path, dtype=float)
+    seg = np.diff(path, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    keep = lengths > 1e-9
+    seg, lengths = seg[keep], lengths[keep]
+    s_mm = np.asarray(s_mm, dtype=float)
+    if not len(seg):
+        return np.repeat(path[:1], len(s_mm), axis=0), np.zeros((len(s_mm), path.shape[1]))
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    knots = np.vstack([path[:1], path[1:][keep]])
+    points = np.column_stack([np.interp(s_mm, cum, knots[:, d]) for d in range(path.shape[1])])
+    i = np.clip(np.searchsorted(cum, s_mm, side="right") - 1, 0, len(seg) - 1)
+    return points, seg[i] / lengths[i, None]
+
+
+def path_length(path: np.ndarray) -> float:
+    """A polyline's length, mm."""
+    return float(np.linalg.norm(np.diff(np.asarray(path, dtype=float), axis=0), axis=1).sum())
+
+
 def _dedupe(points: list[np.ndarray]) -> np.ndarray:
     out = [points[0]]
     for p in points[1:]:

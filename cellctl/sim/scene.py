@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cellctl.link.jobs import Bead
-from cellctl.link.motion import Trajectory
+from cellctl.link.motion import Trajectory, path_length, points_along
+from cellctl.sim.beads import unit_section
 from cellctl.sim.heightmap import HeightMap, Profile, deposit_bead
 
 BeadSize = Callable[[Bead], tuple[Profile, Profile]]  # bead -> (width, height) along s
@@ -43,7 +44,7 @@ def overlap_scale(old_rel: np.ndarray, x: np.ndarray, width: float, height: floa
 
     def added(k: float) -> float:
         r = math.sqrt(k)
-        sec = height * r * np.clip(1.0 - (2.0 * x / (width * r)) ** 2, 0.0, None)
+        sec = height * r * unit_section("parabolic", 2.0 * x / (width * r))
         return float(np.maximum(sec - old, 0.0).sum()) * dx
 
     if added(1.0) >= 0.98 * target:
@@ -65,11 +66,8 @@ def surface_along(hm: HeightMap, path_xy: np.ndarray, nominal_z: float, step_mm:
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The surface under a path every `step_mm` of arc length: (s, x, y, z), z `nominal_z`
     where the map has none. What a bead is laid on (its base), sampled as it begins."""
-    seg = np.diff(path_xy, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
-    s = np.arange(0.0, cum[-1] + step_mm, step_mm)
-    x = np.interp(s, cum, path_xy[:, 0])
-    y = np.interp(s, cum, path_xy[:, 1])
+    s = np.arange(0.0, path_length(path_xy) + step_mm, step_mm)
+    x, y = points_along(path_xy, s)[0].T
     z = hm.z_at(x, y)
     return s, x, y, np.where(np.isfinite(z), z, nominal_z)
 
