@@ -67,17 +67,30 @@ def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) 
         else:
             assert counted == marks, (bead, sorted(set(range(marks)) - set(got)), gaps)
         assert len(got) == len(set(got))
-    assert len(slices) >= 38, gaps  # a lost frame may leave a gap, never a silent hole
+    # How many marks go unmeasured depends on how busy the machine is (a host that stalls the
+    # fake robot 0.12 s makes the link re-learn its clock and forget the poses before: a CI
+    # run lost 4 of 41 that way). What does not depend on it: every unmeasured mark is
+    # accounted above, for a cause a stall explains (no frame in the window, no pose for a
+    # frame, a pose hole, the bead closed before its last frames were read), never because
+    # the slice box missed the image
+    for g in gaps:
+        assert g["reason"] in {"no_frame", "no_pose", "pose_gap", "bead_end"}, g
+        if g["reason"] == "bead_end":  # only marks the camera had not yet passed
+            assert g["s_from_mm"] >= LENGTH_MM[g["bead_id"]] - 25.0, g
+    assert slices, gaps  # the replay tests below need something to reprocess
     ok = [r for r in slices if r["ok"]]
     # a slice fails only for a cause: within a bead width of an end, where the caps and the
-    # blobs are (capture/bead_ends.py; 4 of 41 by design, 5-6 under stress-ci: a counted
-    # mark past a reckoned pose hole, an end whose halves differ), and it says so
+    # blobs are (capture/bead_ends.py), and it says so
     for r in slices:
         if not r["ok"]:
+            s = 2.5 * r["index"]
             assert r["reason"].startswith(("bead start:", "bead end:")), r
-    assert len(ok) >= len(slices) - 8
+            assert s <= BEAD_WIDTH_MM or s >= LENGTH_MM[r["bead_id"]] - BEAD_WIDTH_MM, r
+    # the slices at the corner (bead 1, s = 40 mm) are flagged as turning, and only they are
+    for r in ok:
+        if r["turn_deg"] >= 10.0:
+            assert r["bead_id"] == 1 and abs(2.5 * r["index"] - 40.0) <= BEAD_WIDTH_MM, r
     straight = [r for r in ok if r["turn_deg"] < 10.0]
-    assert len(straight) >= len(ok) - 4  # the slices at the corner are flagged
     for r in straight:  # the fake camera's bead through the real profiler
         s = 2.5 * r["index"]
         if BEAD_WIDTH_MM <= s <= LENGTH_MM[r["bead_id"]] - BEAD_WIDTH_MM:
