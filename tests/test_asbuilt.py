@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cellctl.asbuilt import worker as worker_module
 from cellctl.asbuilt.deviation import LayerDeviation, deviation
 from cellctl.asbuilt.fusion import HeightFusion, image_box
 from cellctl.asbuilt.grid import LayerGrid
@@ -165,7 +166,10 @@ def test_the_store_keeps_each_layers_map(tmp_path):
     assert np.array_equal(LayerGrid.from_bytes(blob).height, g.height)
 
 
-def test_the_worker_process_fuses_what_the_loop_would(tmp_path):
+@pytest.mark.parametrize("through", ["shared ring", "pipe"])
+def test_the_worker_process_fuses_what_the_loop_would(tmp_path, monkeypatch, through):
+    if through == "pipe":  # a crop bigger than a slot of the shared ring is pickled instead
+        monkeypatch.setattr(worker_module, "SLOT_BYTES", 16)
     hm = _scene(1)
     here = HeightFusion((0.0, 25.0), extent_mm=80.0)
     worker = FusionWorker(extent_mm=80.0)

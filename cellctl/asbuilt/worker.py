@@ -2,11 +2,13 @@
 
 Fused in the loop, a frame's 3-10 ms held up the next frame's slices and valve write (the
 simulated cell's frame-to-valve p99 went from 16 to 40-60 ms on this 2-core VM). Here the
-loop cuts the frame to the pixels that can see the region of interest (a tenth of it), and a
-thread sends that over a pipe (its writes block until the worker reads); the worker fuses it,
-at a lower priority than everything on the valve's path. At most MAX_IN_FLIGHT frames wait
-for it: a busy worker skips frames (counted) rather than queueing them, and a cell is seen for
-seconds, by hundreds of frames, so the map loses little.
+loop cuts the frame to the pixels that can see the region of interest (a tenth of it) and
+copies them into a slot of a ring the worker shares; a thread sends the slot's number and the
+frame's pose over a pipe; the worker fuses it, at a lower priority than everything on the
+valve's path. (Pickling the ~100 kB crop through the pipe instead cost the daemon's core its
+GIL and 4 ms of the frame-to-valve p99: 15.8 against 11.3 ms.) At most MAX_IN_FLIGHT frames
+wait for it: a busy worker skips frames (counted) rather than queueing them, and a cell is
+seen for seconds, by hundreds of frames, so the map loses little.
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ from cellctl.asbuilt.next_layer import LayerScales, next_layer_scales
 from cellctl.link.motion import Trajectory
 
 MAX_IN_FLIGHT = 2
+RING_SLOTS = MAX_IN_FLIGHT + 1  # the slot written next is never one the worker may still read
+SLOT_BYTES = 1280 * 720 * 2  # a whole z16 frame of the largest D4xx stream; a bigger crop goes
+# through the pipe itself
 NICE = 10  # below the daemon and the devices' peers: the map never holds up the valve
 START_TIMEOUT_S = 60.0
 MAPS_TIMEOUT_S = 30.0
@@ -38,7 +43,9 @@ class FusionWorker:
         ctx = mp.get_context("spawn")  # not fork: the daemon's process has threads
         self._conn, child = ctx.Pipe()
         self._done = ctx.Value("q", 0, lock=False)
-        self._proc = ctx.Process(target=_serve, args=(child, self._done, fusion, cpus),
+        self._ring = ctx.RawArray("B", RING_SLOTS * SLOT_BYTES)
+        self._proc = ctx.Process(target=_serve, args=(child, self._done, self._ring, fusion,
+                                                      cpus),
                                  name="cellctl-asbuilt", daemon=True)
         self._proc.start()
         child.close()
@@ -103,8 +110,15 @@ class FusionWorker:
         if box is None:
             return False
         rows, cols = box
-        crop = depth[rows, cols].copy()  # a copy: the frame's buffer is reused (the ring)
-        self._queue.put(("frame", crop, depth_scale_m, np.asarray(K, float),
+        view = depth[rows, cols]
+        if view.nbytes <= SLOT_BYTES:  # copied into the shared slot: the frame's buffer is
+            slot = self.sent % RING_SLOTS  # reused (the camera's ring)
+            shared = _slot(self._ring, slot, view.dtype, view.shape)
+            shared[...] = view
+            pixels: tuple | np.ndarray = (slot, view.dtype.str, view.shape)
+        else:
+            pixels = view.copy()
+        self._queue.put(("frame", pixels, depth_scale_m, np.asarray(K, float),
                          np.asarray(T_world_camera, float), layer, roi_mm,
                          (rows.start, cols.start), tuple(depth.shape)))
         self.sent += 1
@@ -146,7 +160,15 @@ class FusionWorker:
             self._proc.close()
 
 
-def _serve(conn, done, fusion: dict[str, Any], cpus: list[int] | None) -> None:
+def _slot(ring, slot: int, dtype: np.dtype | str, shape: tuple[int, ...]) -> np.ndarray:
+    """Slot `slot` of the shared ring as an array of `shape`."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape)) * dtype.itemsize
+    return np.frombuffer(ring, dtype=np.uint8, count=n, offset=slot * SLOT_BYTES
+                         ).view(dtype).reshape(shape)
+
+
+def _serve(conn, done, ring, fusion: dict[str, Any], cpus: list[int] | None) -> None:
     with contextlib.suppress(AttributeError, OSError):  # not every OS can
         if cpus:
             os.sched_setaffinity(0, set(cpus))
@@ -163,9 +185,10 @@ def _serve(conn, done, fusion: dict[str, Any], cpus: list[int] | None) -> None:
         elif msg[0] == "frame" and f is None:
             done.value += 1  # no grid yet: nothing to fuse into
         elif msg[0] == "frame":
-            _, crop, scale, K, T, layer, roi, at, shape = msg
+            _, pixels, scale, K, T, layer, roi, at, shape = msg
+            crop = pixels if isinstance(pixels, np.ndarray) else _slot(ring, *pixels)
             f.add(crop, scale, K, T, layer, roi, crop_at=at, frame_shape=shape)
-            done.value += 1
+            done.value += 1  # the slot is free again
         elif msg[0] == "plans":
             plans = msg[1], msg[2]
         elif msg[0] == "next":

@@ -35,12 +35,15 @@ from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, Message
 from cellctl.profiler.frame import SliceGeometry, profile_frame
 from cellctl.profiler.learner import ShapeLearner
 from cellctl.profiler.result import SliceProfile, failed
-from cellctl.profiler.shapes import BeadShape
+from cellctl.profiler.shapes import PARABOLIC, BeadShape
 from cellctl.profiler.slice import fixed_shape
 from devices.camera import CameraFrame, CameraInfo
 
 Sink = Callable[[dict[str, Any]], None]
 NEIGHBOUR_REACH = 2.0  # a neighbour further than this many target widths is not one
+# a bead's first slices are measured with the shape the last bead learnt, and the run's first
+# bead's with the parabola: the section most beads are modelled with (and the learner's q = 1)
+FIRST_SHAPE = PARABOLIC
 
 
 @dataclass
@@ -103,12 +106,15 @@ class CapturePipeline:
         # the previous bead's surface: a slice's "before", and the fill correction's neighbour
         self.surfaces = surfaces if surfaces is not None else SurfaceMemory()
         self._base_step: float | None = None
+        self._deferred: list[Callable[[], None]] = []  # for after the control step
+        self._last_shape: BeadShape = FIRST_SHAPE  # the last shape a bead learnt
         self.slices = 0
         self.failed_slices = 0
 
     # --- robot events ---------------------------------------------------------------------
 
     def on_robot_event(self, msg: Message) -> None:
+        self.measure_deferred()
         if isinstance(msg, BeadStart):
             self._remember_current()
             info = BeadInfo(msg.bead_id, msg.layer, msg.target_width, msg.target_height,
@@ -123,6 +129,7 @@ class CapturePipeline:
         self._emit_gaps()
 
     def finish(self) -> None:
+        self.measure_deferred()
         self._remember_current()
         self.scheduler.finish()
         self._emit_gaps()
@@ -144,12 +151,44 @@ class CapturePipeline:
     # --- frames ---------------------------------------------------------------------------
 
     def on_frame(self, frame: CameraFrame, now_pc_t: float) -> tuple[FrameVerdict, int]:
-        """Offer a frame; returns the verdict and how many slices it measured."""
+        """Offer a frame; returns the verdict and how many slices it located. The slices the
+        control can learn from are measured now; those within a bead width of an end (never
+        control's, and three profiles each: bead_ends.py) wait for `measure_deferred`, so a
+        frame that holds both does not hold the correction up by the end's ~6 ms."""
+        self.measure_deferred()
         verdict, captures = self.scheduler.offer(frame, now_pc_t)
         for cap in captures:  # each converts only its crop of the raw frame
-            self._measure(cap, frame, now_pc_t)
+            if self._end_of(cap) is None:
+                self._measure(cap, frame, now_pc_t)
+            else:
+                self._deferred.append(lambda c=cap: self._measure(c, frame, now_pc_t))
         self._emit_gaps()
         return verdict, len(captures)
+
+    def measure_deferred(self) -> int:
+        """Do what the last frame left for after the control step: its end slices, and the
+        free fits that teach a bead its shape while its first slices are measured with the
+        last bead's (each with the frame's own time, so a replay gets the same). The live
+        path calls this after the step; every other input calls it first, so the records
+        come out in the same order however the caller interleaves. Returns how many."""
+        todo, self._deferred = self._deferred, []
+        for work in todo:
+            work()
+        return len(todo)
+
+    def _learn(self, state: _BeadState, free_fit: SliceProfile) -> None:
+        """One freely fitted slice into the bead's learner; its shape once it has enough."""
+        if state.shape is not None:
+            return
+        state.learner.observe(free_fit)
+        state.shape = state.learner.shape()
+        if state.shape is not None:
+            self._last_shape = state.shape
+
+    def _end_of(self, cap: Capture) -> str | None:
+        state = self._beads.get(cap.mark.bead_id)
+        width = state.info.target_width_mm if state is not None else 0.0
+        return near_end(cap.mark.s_mm, cap.to_end_mm, width)
 
     def _measure(self, cap: Capture, frame: CameraFrame, now_pc_t: float) -> None:
         state = self._beads.get(cap.mark.bead_id)
@@ -158,18 +197,27 @@ class CapturePipeline:
                 cap.mark.bead_id, cap.mark.layer, 0.0, 0.0)))
         hint = self._neighbour_hint(cap, state.info)
         geometry, substrate = self._on_layer_below(cap)
-        end = near_end(cap.mark.s_mm, cap.to_end_mm, state.info.target_width_mm)
+        end = self._end_of(cap)
         length = None if cap.to_end_mm is None else cap.mark.s_mm + cap.to_end_mm
         cap_reason = past_end(geometry, cap.mark.s_mm, length, end) if end else None
 
-        def measure(g: SliceGeometry, previous: SliceProfile | None) -> SliceProfile:
+        def measure(g: SliceGeometry, previous: SliceProfile | None,
+                    shape: BeadShape | None = state.shape) -> SliceProfile:
             return profile_frame(frame.depth, self.camera.K, cap.T_world_camera,
-                                 self.settings.profiler, geometry=g, shape=state.shape,
+                                 self.settings.profiler, geometry=g, shape=shape,
                                  previous=previous, neighbour_hint_mm=hint,
                                  substrate_z_mm=substrate, depth_scale_m=frame.depth_scale_m)
 
+        learning = state.shape is None and self.settings.profiler.method == "fit" and not end
         if cap_reason is not None:  # bead_ends.py: the cap, not a section
             prof = failed(cap_reason, method=self.settings.profiler.method)
+        elif learning:
+            # the free fits that learn this bead's shape cost 5-15 ms a slice: measure with
+            # the last bead's shape now (a size fit, as every later slice; before any bead
+            # has learnt one, the parabola), learn after the control step
+            previous = state.previous
+            prof = measure(geometry, previous, self._last_shape)
+            self._deferred.append(lambda: self._learn(state, measure(geometry, previous)))
         else:
             prof = measure(geometry, None if end else state.previous)
             if end and prof.ok:  # one section along the slice, or none; this bead's only
@@ -177,10 +225,8 @@ class CapturePipeline:
                        or uniform_reason(end, *(measure(h, None) for h in halves(geometry))))
                 if why is not None:
                     prof = failed(why, method=prof.method, n_points=prof.n_points, y_mm=prof.y_mm)
-        if state.shape is None and self.settings.profiler.method == "fit" and not end:
-            state.learner.observe(prof)
-            state.shape = state.learner.shape()
-        state.previous = prof if prof.ok and not end else None
+        if not end:  # an end slice (measured after the frame's others) leaves the warm start
+            state.previous = prof if prof.ok else None
         self.slices += 1
         self.failed_slices += 0 if prof.ok else 1
         record = slice_record(cap, prof, state.info, now_pc_t, hint, geometry)

@@ -86,6 +86,7 @@ def replay(recording: Recording, settings: Settings,
                 frame = recording.frame(line, recording.camera)
                 frames = {counter: frame}  # a frame is offered again only while it waits
             pipeline.on_frame(frame, float(line["now"]))
+            pipeline.measure_deferred()  # the end slices, as live after its control step
             summary.offers += 1
         else:
             raise RecordingError(f"unknown line kind {kind!r} in {recording.dir}/stream.jsonl")

@@ -37,6 +37,12 @@ from devices.camera import CameraError, CameraFrame, DepthCamera
 
 log = get_logger("cellctl.capture")
 RETRY_S = 0.001
+# How long the capture path lets a control step it kicked finish before doing the frame's
+# other work (end slices, the store's commit, the as-built fusion): each of those holds the
+# loop for 1-10 ms, and the valve's answer would wait behind it. Bounded, because a valve that
+# stops answering holds its step for the write timeout and frames keep coming (11 ms apart at
+# 90 fps); the loop serves poses meanwhile.
+STEP_WAIT_S = 0.008
 
 
 class CaptureService:
@@ -46,7 +52,7 @@ class CaptureService:
                  faults: FaultLog, *, sink: Callable[[dict[str, Any]], None] | None = None,
                  record_to: str | None = None, record_all_frames: bool = False,
                  store: RunStore | None = None, keep_results: bool = True,
-                 after_frame: Callable[[], Awaitable[None]] | None = None,
+                 after_frame: Callable[[], Awaitable[asyncio.Task | None]] | None = None,
                  surfaces: SurfaceMemory | None = None) -> None:
         self.settings = settings
         self.buffer = buffer
@@ -62,7 +68,8 @@ class CaptureService:
         # days and keeps its records in the store only
         self.results: list[dict[str, Any]] = []
         self._keep = keep_results
-        self.after_frame = after_frame  # awaited after each frame's slices (the control step)
+        # awaited after each frame's slices: the control step it started, if any
+        self.after_frame = after_frame
         self.store = store  # every slice and gap committed before the next is taken
         self.surfaces = surfaces  # shared with the fill correction (control/geometry.py)
         # the as-built map: every frame fused after its control step (asbuilt/live.py)
@@ -142,12 +149,11 @@ class CaptureService:
                     self.faults.raise_fault("CAMERA_FAILED", str(exc), "no more slices measured")
                     return
                 await self._process(frame)
-                if self.after_frame is not None:
-                    await self.after_frame()
-                if self.store is not None:
-                    # the control step the slices kicked sends its write first; its commit
-                    # then overlaps the valve's answer, and still precedes the next frame
-                    await asyncio.sleep(0)
+                step = await self.after_frame() if self.after_frame is not None else None
+                if step is not None:  # the frame's slices kicked a control step: its write
+                    await asyncio.wait({step}, timeout=STEP_WAIT_S)  # goes out, answered
+                self.pipeline.measure_deferred()  # the frame's end slices (no control use)
+                if self.store is not None:  # the slices, after the step they caused
                     self.store.commit_pending()
                 if self.fusion is not None:  # after the valve's write: it never waits
                     self.fusion.on_frame(frame.depth, frame.depth_scale_m,

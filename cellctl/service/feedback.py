@@ -133,17 +133,20 @@ class Feedback:
             arrival = record["t_arrival"]
             self._waiting.append((record["bead_id"], record["index"], arrival))
 
-    async def after_frame(self) -> None:
+    async def after_frame(self) -> asyncio.Task | None:
         """The capture path, after a frame's slices: a slice moved the estimate, so the
         control loop steps now, and its correction goes out before the next frame is taken
-        rather than at the next tick. In a task of its own: the capture path never waits on
-        a device (a valve that stops answering holds the step for its write timeout), and
-        while one such step is still writing, the next slice waits for the tick."""
+        rather than at the next tick. In a task of its own, returned: the capture path waits
+        for it only a bounded time (a valve that stops answering holds the step for its write
+        timeout), and while one such step is still writing, the next slice waits for the
+        tick."""
         if self._waiting:
             self._processed_t = self.now()
         if self._waiting and self.loop is not None and (
                 self._step_task is None or self._step_task.done()):
             self._step_task = asyncio.create_task(self.loop.step(), name="control-step")
+            return self._step_task
+        return None
 
     async def settle(self) -> None:
         """Wait for a step the capture path started (at shutdown)."""

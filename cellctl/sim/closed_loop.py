@@ -171,6 +171,7 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
                 still.append(frame)
                 continue
             verdict, _ = pipeline.on_frame(frame, now)
+            pipeline.measure_deferred()  # the end slices, as live after its control step
             if verdict is FrameVerdict.WAIT:
                 still.append(frame)
         waiting = still
