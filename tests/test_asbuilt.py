@@ -274,3 +274,12 @@ def test_the_report_links_the_maps_and_export_gives_the_deviation_per_layer(tmp_
     assert row["regions"] and row["regions"][0]["kind"] == "under"
     assert main(["export", str(bare), "--asbuilt", "--set", f"store.path={db}"]) == 1
     assert "no as-built maps" in capsys.readouterr().err
+
+
+def test_the_worker_says_when_it_has_started_and_not_after_it_stopped():
+    worker = FusionWorker(extent_mm=80.0)
+    try:
+        assert worker.wait_ready(60.0)  # its imports done: the daemon waits for this
+    finally:
+        worker.close()
+    assert not worker.wait_ready(0.0)

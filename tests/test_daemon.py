@@ -251,3 +251,18 @@ def test_a_killed_daemon_leaves_a_sound_store_and_the_next_marks_its_run_interru
     assert again.returncode == 0, again.stderr
     states = {r["id"]: r["state"] for r in runs(db)}
     assert states == {1: "interrupted", 2: "finished"}
+
+
+async def test_with_the_map_on_the_daemon_is_started_only_once_its_fusion_worker_is(tmp_path):
+    settings = _settings(tmp_path, "asbuilt.enabled=true")
+    daemon = CellDaemon(settings, camera=_camera(settings),
+                        actuator=FakeActuator(settings.actuator), store=_store(settings),
+                        robot_port=0)
+    worker = daemon.capture.fusion._worker
+    try:
+        await daemon.start()
+        # its imports (1-2 s of a core) were done before a job could start: in the middle of
+        # the first bead they took the fake valve's core (frame-to-valve 11-16 ms)
+        assert worker._ready.is_set()
+    finally:
+        await daemon.shutdown()

@@ -52,6 +52,7 @@ class FusionWorker:
         self.sent = 0
         self.skipped = 0
         self._closed = False
+        self._ready = threading.Event()  # the worker has imported what it needs
         # the worker's answers, read by a thread of their own: next-layer factors as they
         # come (polled by the loop), the maps once at the end
         self.scales: queue.SimpleQueue[tuple[int, LayerScales | str]] = queue.SimpleQueue()
@@ -79,11 +80,20 @@ class FusionWorker:
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 return
-            if msg[0] == "scales":
+            if msg[0] == "ready":
+                self._ready.set()
+            elif msg[0] == "scales":
                 self.scales.put((msg[1], msg[2]))
             elif msg[0] == "maps":
                 self._maps.put(msg[1])
                 return
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> bool:
+        """Block until the worker has started (its imports: 1-2 s of a core). Started while a
+        job runs, that burst took the fake valve's core in the simulated cell, and the first
+        bead's frame-to-valve times with it (11-16 ms). False if it did not within
+        `timeout_s`, or died."""
+        return not self._closed and self._ready.wait(timeout_s) and self._proc.is_alive()
 
     def start_grid(self, centre_xy_mm: tuple[float, float]) -> None:
         self._queue.put(("grid", tuple(map(float, centre_xy_mm))))
@@ -173,6 +183,7 @@ def _serve(conn, done, ring, fusion: dict[str, Any], cpus: list[int] | None) -> 
         if cpus:
             os.sched_setaffinity(0, set(cpus))
         os.nice(NICE)
+    conn.send(("ready",))  # this module's imports are done: numpy, scipy, the fusion
     f: HeightFusion | None = None
     plans: tuple[Trajectory, Trajectory] | None = None
     while True:

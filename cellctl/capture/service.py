@@ -43,6 +43,7 @@ RETRY_S = 0.001
 # stops answering holds its step for the write timeout and frames keep coming (11 ms apart at
 # 90 fps); the loop serves poses meanwhile.
 STEP_WAIT_S = 0.008
+FUSION_START_S = 30.0  # the as-built worker's start (its imports), before the daemon is ready
 
 
 class CaptureService:
@@ -178,6 +179,14 @@ class CaptureService:
             if verdict is not FrameVerdict.WAIT:
                 return
             await asyncio.sleep(RETRY_S)
+
+    async def fusion_ready(self) -> None:
+        """Wait for the as-built fusion's worker to start (the daemon, before it says it is
+        ready); a worker that does not is logged, and its frames are skipped meanwhile."""
+        if self.fusion is not None and not await asyncio.to_thread(self.fusion.wait_ready,
+                                                                   FUSION_START_S):
+            log.warning("asbuilt_worker_not_ready", waited_s=FUSION_START_S,
+                        effect="frames are skipped until it reads them")
 
     async def close(self) -> None:
         """Stop the camera thread and the device; flush the recording; store the as-built

@@ -288,6 +288,7 @@ class CellDaemon:
             except (CameraError, TimeoutError) as exc:
                 raise StartupError("CAMERA_UNAVAILABLE", "depth camera",
                                    str(exc) or "did not start in time") from None
+            await self.capture.fusion_ready()
         if self.control_socket_path is not None:
             from cellctl.service.control_socket import ControlSocket, ControlSocketError
 
