@@ -47,7 +47,7 @@ from cellctl.link.motion import TOOL_DOWN  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
 from cellctl.sim.heightmap import HeightMap, deposit_bead  # noqa: E402
-from devices.fake_camera import fake_intrinsics, frame_sensor_for  # noqa: E402
+from devices.fake_sensor import fake_intrinsics, frame_sensor_for  # noqa: E402
 
 TARGET_MM = {"model": 0.1, "stereo": 0.25}
 COVERED = 0.98
@@ -153,7 +153,7 @@ def next_layer(tmp: Path) -> None:
     from cellctl.asbuilt.grid import LayerGrid
     from cellctl.asbuilt.plan import planned_surfaces
     from cellctl.link.motion import plan_job
-    from cellctl.sim.cell import cell_job
+    from cellctl.sim.scenarios import cell_job
 
     design = plan_job(cell_job(0.0))
     print("| scenario | next layer | layer | RMS mm | ends RMS / mean mm | under / over area "

@@ -36,7 +36,8 @@ from _common import check, machine, summary  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
-from cellctl.sim.cell import SCENARIOS, simulate  # noqa: E402
+from cellctl.sim.cell import simulate  # noqa: E402
+from cellctl.sim.scenarios import SCENARIOS  # noqa: E402
 
 CALIBRATION = ROOT / "config" / "sim-model-cal.yaml"
 TREND = "speed-ramp (no plan ahead: control.plan_ahead false)"

@@ -27,6 +27,7 @@ import numpy as np
 from cellctl.config.schema import CameraSection
 from cellctl.sim.heightmap import HeightMap
 from devices.camera import CameraError
+from devices.fake_sensor import frame_sensor_for
 
 START_TIMEOUT_S = 60.0  # a spawned interpreter importing numpy, OpenCV and the renderer
 FRAME_TIMEOUT_S = 10.0
@@ -128,8 +129,6 @@ def give_way() -> None:
 
 def _render_loop(conn: Connection, camera: CameraSection, hm: HeightMap,
                  out_shm: SharedMemory) -> None:
-    from devices.fake_camera import frame_sensor_for
-
     out = np.ndarray((camera.height, camera.width), np.uint16, buffer=out_shm.buf)
     sensor = frame_sensor_for(camera)
     conn.send("ready")

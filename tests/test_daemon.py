@@ -24,7 +24,7 @@ from cellctl.faults import FaultLog
 from cellctl.link.motion import plan_job
 from cellctl.service.daemon import CellDaemon, StartupError
 from cellctl.service.notify import SystemdNotifier
-from cellctl.sim.cell import cell_job
+from cellctl.sim.scenarios import cell_job
 from cellctl.sim.scene import TrajectoryScene
 from cellctl.store import RunStore, runs
 from devices.fake_actuator import FakeActuator

@@ -28,7 +28,7 @@ from cellctl.link.egm_messages import (
 from cellctl.link.motion import plan_job
 from cellctl.link.pose_buffer import PoseBuffer
 from cellctl.service.daemon import CellDaemon
-from cellctl.sim.cell import cell_job
+from cellctl.sim.scenarios import cell_job
 from devices.fake_egm import FakeEgmConfig
 from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
 

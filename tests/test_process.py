@@ -78,7 +78,8 @@ def test_the_flow_drift_scenario_lays_beads_far_off_target_open_loop() -> None:
     feedback, puts the beads >= 0.35 mm RMS off (a broken feedback would then fail there).
     The process alone, in the job's time: no real-time cell needed for an open loop."""
     from cellctl.config import load_settings
-    from cellctl.sim.cell import laid_errors, scenario_process, scenario_trajectory
+    from cellctl.sim.cell import laid_errors
+    from cellctl.sim.scenarios import scenario_process, scenario_trajectory
 
     settings = load_settings(None, [])
     traj = scenario_trajectory("flow-drift")
@@ -119,8 +120,9 @@ def _open_loop(process, traj, dt: float = 0.004, wait_s: float = 0.2) -> None:
 def test_the_ends_are_scored_beside_the_windowed_width() -> None:
     """width_start_error_mm / width_end_error_mm: mean |laid - target| over each bead's first
     and last bead width, the part laid_errors' window leaves out (issue 14)."""
-    from cellctl.sim.cell import end_errors, laid_errors, scenario_trajectory
+    from cellctl.sim.cell import end_errors, laid_errors
     from cellctl.sim.process import BeadRecord
+    from cellctl.sim.scenarios import scenario_trajectory
 
     traj = scenario_trajectory("nominal")
     beads = {}
@@ -141,8 +143,9 @@ def test_the_ends_are_scored_beside_the_windowed_width() -> None:
 def test_the_worst_bead_and_the_end_slices_are_scored_against_what_was_laid() -> None:
     """Issue 14's numbers as the summary reports them: the worst |laid - target| / target in
     the scored window, and the ok end slices' measured - laid width."""
-    from cellctl.sim.cell import end_slice_errors, scenario_trajectory, worst_relative_width
+    from cellctl.sim.cell import end_slice_errors, worst_relative_width
     from cellctl.sim.process import BeadRecord
+    from cellctl.sim.scenarios import scenario_trajectory
 
     traj = scenario_trajectory("nominal")
     s = np.round(np.arange(0.0, 50.0 + 1e-9, 0.5), 6)

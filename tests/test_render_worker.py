@@ -10,7 +10,7 @@ import numpy as np
 
 from cellctl.config import load_settings
 from cellctl.link.motion import plan_job
-from cellctl.sim.cell import cell_job
+from cellctl.sim.scenarios import cell_job
 from cellctl.sim.scene import TrajectoryScene
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
 

@@ -34,7 +34,8 @@ import yaml
 from cpu_hog import cpu_hog
 
 from cellctl.config import load_settings
-from cellctl.sim.cell import SCENARIOS, CellResult, simulate
+from cellctl.sim.cell import CellResult, simulate
+from cellctl.sim.scenarios import SCENARIOS
 from cellctl.store import runs
 
 pytestmark = pytest.mark.xdist_group("cell")

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cellctl.cli import main
-from cellctl.sim.cell import SCENARIOS
+from cellctl.sim.scenarios import SCENARIOS
 from cellctl.store import slice_rows
 
 

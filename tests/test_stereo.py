@@ -13,12 +13,13 @@ from cellctl.config import ConfigError, Settings, load_settings
 from cellctl.evaluation.stereo_beads import StereoBeadCase, measure, render_case
 from cellctl.inputs import load_frame
 from cellctl.link.motion import plan_job
-from cellctl.sim.cell import cell_job
 from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics
 from cellctl.sim.heightmap import HeightMap
+from cellctl.sim.scenarios import cell_job
 from cellctl.sim.scene import TrajectoryScene
 from cellctl.sim.stereo import StereoParams, StereoSensor, disparity_range, right_imager_pose
-from devices.fake_camera import FakeDepthCamera, ModelSensor, footprint_margin_mm
+from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
+from devices.fake_sensor import ModelSensor
 
 W, H = 848, 480
 K = d405_intrinsics(W, H)

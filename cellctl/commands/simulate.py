@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from cellctl.config import ConfigError, Settings
-from cellctl.sim.cell import SCENARIOS
+from cellctl.sim.scenarios import SCENARIOS
 
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:

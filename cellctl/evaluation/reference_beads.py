@@ -29,14 +29,10 @@ from cellctl.link.motion import TOOL_DOWN
 from cellctl.sim.depth_render import write_frame_npz
 from cellctl.sim.heightmap import HeightMap, deposit_bead
 from cellctl.sim.process import AREA_FACTOR
-from devices.fake_camera import (
-    FrameSensor,
-    fake_intrinsics,
-    footprint_margin_mm,
-    frame_sensor_for,
-)
+from devices.fake_camera import footprint_margin_mm
+from devices.fake_sensor import FrameSensor, fake_intrinsics, frame_sensor_for
 
-# the simulated cell's material and print height (cellctl.sim.cell.cell_job: 6 x 2 mm beads,
+# the simulated cell's material and print height (cellctl.sim.scenarios.cell_job: 6 x 2 mm beads,
 # layers of 2 mm); reference beads span what the cell lays, and some more either way
 SHAPE = "parabolic"
 WIDTH_MM = (4.5, 8.0)

@@ -273,7 +273,7 @@ async def _cell(ctl: Connection, frames: Connection, status: CellStatus, setting
 async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
                scenario: str, time_scale: float, ring: FrameRing) -> None:
     status.enter("importing the simulation")
-    from cellctl.sim.cell import scenario_process, scenario_trajectory
+    from cellctl.sim.scenarios import scenario_process, scenario_trajectory
     from cellctl.sim.scene import TrajectoryScene
     from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
     from devices.fake_egm import FakeEgmConfig

@@ -42,7 +42,8 @@ from cellctl.sim.capture_sim import camera_info_for
 from cellctl.sim.process import AREA_FACTOR, ProcessSim
 from cellctl.sim.scene import TrajectoryScene
 from devices.camera import CameraFrame
-from devices.fake_camera import fake_intrinsics, footprint_margin_mm, frame_sensor_for
+from devices.fake_camera import footprint_margin_mm
+from devices.fake_sensor import fake_intrinsics, frame_sensor_for
 
 LATENCY_S = 0.0005
 FRAME_DELAY_S = 0.008
