@@ -3,7 +3,9 @@ profiler joined, with no I/O of its own, so the live daemon and `cellctl replay`
 the same code on the same sequence of inputs and get the same results.
 
 Per bead the cross-section family is learnt from the bead's first slices (ShapeLearner), then
-each slice fits only its size, warm-started from the previous slice. The neighbour bead's
+each slice fits only its size, warm-started from the previous slice. What the control step
+does not need waits for after it (`measure_deferred`): the learning's free fits, and the
+slices within a bead width of an end. The neighbour bead's
 position, which fill classification needs (docs/profiler.md: 97 % with it, 60 % without), is
 the nearest earlier bead of the same layer, taken from its recorded track.
 """
