@@ -57,9 +57,10 @@ class LiveFusion:
         self._answers: queue.SimpleQueue[tuple[int, LayerScales | str]] = queue.SimpleQueue()
         self.factors: dict[int, float | str] = {}  # per layer asked: median factor, or why none
 
-    def wait_ready(self, timeout_s: float) -> bool:
-        """Block until the fusion worker (if one) has started; False if it did not."""
-        return self._worker is None or self._worker.wait_ready(timeout_s)
+    def wait_ready(self) -> bool:
+        """Block until the fusion worker (if one) has started; False if it did not
+        (worker.START_TIMEOUT_S)."""
+        return self._worker is None or self._worker.wait_ready()
 
     def snapshot(self) -> dict[str, object]:
         """For `cellctl status`: the layer being mapped, the frames fused and skipped (a busy

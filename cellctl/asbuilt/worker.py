@@ -32,7 +32,7 @@ RING_SLOTS = MAX_IN_FLIGHT + 1  # the slot written next is never one the worker 
 SLOT_BYTES = 1280 * 720 * 2  # a whole z16 frame of the largest D4xx stream; a bigger crop goes
 # through the pipe itself
 NICE = 10  # below the daemon and the devices' peers: the map never holds up the valve
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 30.0  # the worker's start (its imports), which the daemon waits for
 MAPS_TIMEOUT_S = 30.0
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.live import LiveFusion
+from cellctl.asbuilt.worker import START_TIMEOUT_S
 from cellctl.capture.pipeline import CapturePipeline
 from cellctl.capture.pump import CameraPump
 from cellctl.capture.recording import RecordingWriter
@@ -43,7 +44,6 @@ RETRY_S = 0.001
 # stops answering holds its step for the write timeout and frames keep coming (11 ms apart at
 # 90 fps); the loop serves poses meanwhile.
 STEP_WAIT_S = 0.008
-FUSION_START_S = 30.0  # the as-built worker's start (its imports), before the daemon is ready
 
 
 class CaptureService:
@@ -183,9 +183,8 @@ class CaptureService:
     async def fusion_ready(self) -> None:
         """Wait for the as-built fusion's worker to start (the daemon, before it says it is
         ready); a worker that does not is logged, and its frames are skipped meanwhile."""
-        if self.fusion is not None and not await asyncio.to_thread(self.fusion.wait_ready,
-                                                                   FUSION_START_S):
-            log.warning("asbuilt_worker_not_ready", waited_s=FUSION_START_S,
+        if self.fusion is not None and not await asyncio.to_thread(self.fusion.wait_ready):
+            log.warning("asbuilt_worker_not_ready", waited_s=START_TIMEOUT_S,
                         effect="frames are skipped until it reads them")
 
     async def close(self) -> None:
