@@ -41,13 +41,13 @@ from _common import check, machine, numpy_op_us, pin_one_core, summary, unpin  #
 
 from cellctl.asbuilt.deviation import LayerDeviation, deviation  # noqa: E402
 from cellctl.asbuilt.fusion import HeightFusion  # noqa: E402
-from cellctl.capture.mount import CameraMount  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.link.motion import TOOL_DOWN  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
+from cellctl.physics.heightmap import HeightMap, deposit_bead  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
-from cellctl.sim.heightmap import HeightMap, deposit_bead  # noqa: E402
 from devices.fake_sensor import fake_intrinsics, frame_sensor_for  # noqa: E402
+from devices.mount import CameraMount  # noqa: E402
 
 TARGET_MM = {"model": 0.1, "stereo": 0.25}
 COVERED = 0.98

@@ -3,7 +3,7 @@
 Target (the fake camera device): render + SensorModel.apply <= 10 ms median per frame, on
 this machine's 2 cores and pinned to one (reported both; OpenCV runs 1 thread when pinned,
 as oversubscribing one core only adds switches), against the exact renderer
-(cellctl.sim.depth_render.ray_depths, timed here on the same raster). Also: painting a
+(cellctl.physics.depth_render.ray_depths, timed here on the same raster). Also: painting a
 2.5 mm increment of a bead <= 1 ms median. Scene: 6 beads 6 x 2 mm at 5.5 mm pitch, 60 mm
 long, and a second layer of 4 beads (the last one 25 mm laid), on a 0.1 mm raster covering
 both cameras' footprints; the camera 120 mm above the top layer, looking straight down or
@@ -35,10 +35,10 @@ from _common import (  # noqa: E402
     unpin,
 )
 
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, ray_depths  # noqa: E402
-from cellctl.sim.heightmap import HeightMap, deposit_bead  # noqa: E402
-from cellctl.sim.heightmap_render import HeightMapRenderer  # noqa: E402
-from cellctl.sim.sensor_model import sensor_model_for  # noqa: E402
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics, ray_depths  # noqa: E402
+from cellctl.physics.heightmap import HeightMap, deposit_bead  # noqa: E402
+from cellctl.physics.heightmap_render import HeightMapRenderer  # noqa: E402
+from cellctl.physics.sensor_model import sensor_model_for  # noqa: E402
 
 W, H = 848, 480
 RES_MM = 0.1

@@ -2,7 +2,7 @@
 
 Six beads of 6 x 2 mm at a 5 mm pitch, 40 mm long. The third is laid 1.5 mm too far out (a
 gap: underfill) or 2 mm too close (crowding: overfill), and the rest follow it at the right
-pitch. The scene conserves volume beside a neighbour (cellctl/sim/scene.py), so crowding
+pitch. The scene conserves volume beside a neighbour (cellctl/physics/scene.py), so crowding
 piles material into the groove.
 
 Three ways to run the flow loop on it:

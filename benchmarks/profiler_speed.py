@@ -19,16 +19,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from _common import check, machine, numpy_op_us, pin_one_core, summary, timings_us, unpin  # noqa: E402
 
-from cellctl.profiler import PARABOLIC, ProfilerParams, ShapeLearner, profile_slice  # noqa: E402
-from cellctl.profiler.frame import profile_frame  # noqa: E402
-from cellctl.profiler.sensor import SensorParams, SensorTerms  # noqa: E402
-from cellctl.sim.beads import Bead, Sampling, Surface, sample  # noqa: E402
-from cellctl.sim.depth_render import (  # noqa: E402
+from cellctl.physics.beads import Bead, Sampling, Surface, sample  # noqa: E402
+from cellctl.physics.depth_render import (  # noqa: E402
     camera_looking_down,
     d405_intrinsics,
     render_depth,
     sr300_intrinsics,
 )
+from cellctl.profiler import PARABOLIC, ProfilerParams, ShapeLearner, profile_slice  # noqa: E402
+from cellctl.profiler.frame import profile_frame  # noqa: E402
+from cellctl.profiler.sensor import SensorParams, SensorTerms  # noqa: E402
 
 THESIS_MS = 91.1
 

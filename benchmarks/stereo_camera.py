@@ -35,11 +35,11 @@ from fake_camera_render import RES_MM, cameras, footprint_mm, paint  # noqa: E40
 
 from cellctl.config import Settings  # noqa: E402
 from cellctl.evaluation.stereo_beads import benchmark_cases, measure, render_case  # noqa: E402
-from cellctl.sim.depth_render import d405_intrinsics  # noqa: E402
-from cellctl.sim.heightmap import HeightMap  # noqa: E402
-from cellctl.sim.heightmap_render import HeightMapRenderer  # noqa: E402
-from cellctl.sim.sensor_model import sensor_model_for  # noqa: E402
-from cellctl.sim.stereo import StereoParams, StereoSensor, refine_disparity  # noqa: E402
+from cellctl.physics.depth_render import d405_intrinsics  # noqa: E402
+from cellctl.physics.heightmap import HeightMap  # noqa: E402
+from cellctl.physics.heightmap_render import HeightMapRenderer  # noqa: E402
+from cellctl.physics.sensor_model import sensor_model_for  # noqa: E402
+from cellctl.physics.stereo import StereoParams, StereoSensor, refine_disparity  # noqa: E402
 
 W, H = 848, 480
 

@@ -18,6 +18,7 @@ from pydantic import ValidationError
 from cellctl.config.errors import ConfigError
 from cellctl.config.explain import read_yaml
 from cellctl.inputs import InputError, expand_paths, load_frame
+from cellctl.profiler.bead import measure_bead
 from cellctl.profiler.frame import slice_geometry
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.sensor import (
@@ -117,7 +118,6 @@ def measure_reference(bead: ReferenceBead, params: ProfilerParams,
                       plane_correction: np.ndarray) -> MeasuredBead:
     """The bead measured as `cellctl profile` reads its frame(s), with no sensor correction
     (the fit replaces any correction, it does not compose with it)."""
-    from cellctl.commands.profile import measure_bead
 
     raw = params.model_copy(update={"sensor": SensorParams()})
     frames = []

@@ -1,5 +1,7 @@
 """Reading what `cellctl profile` and `cellctl calibrate` are given: point clouds and depth
-frames on disk. All I/O of the profiler's inputs lives here; the profiler itself reads none.
+frames on disk, and writing depth frames in the same format (`write_frame_npz`: a recording's
+frames, the reference beads, the tests' frames). All I/O of the profiler's inputs lives here;
+the profiler itself reads none.
 
 Formats:
 - `.npy`: an (N, 3) float array of points in metres, in the bead frame;
@@ -175,3 +177,44 @@ def expand_paths(paths: list[str]) -> Iterator[tuple[Path, str]]:
         else:
             yield path, (f"error:{path}: unknown input type {path.suffix!r}; expected "
                          f"{', '.join(CLOUD_SUFFIXES + (FRAME_SUFFIX,))} or a directory of frames")
+
+
+def write_frame_npz(
+    path: str | Path,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_world_camera: np.ndarray,
+    *,
+    depth_scale: float | None = None,
+    travel_dir: np.ndarray | None = None,
+    roi: np.ndarray | None = None,
+    timestamp: float | None = None,
+    extra: dict[str, float] | None = None,
+    compresslevel: int = 6,
+) -> Path:
+    """Write one depth frame in the .npz format cellctl.inputs.load_frame reads, to exactly
+    `path` (no suffix is added). `extra` scalars are stored beside (a recording keeps the
+    frame counter and arrival time there). `compresslevel` 1 is what a recorder keeping up
+    with a camera uses: 8 ms for a 848x480 frame here, against 60 ms at numpy's default 6, for
+    a file a third larger."""
+    depth = np.asarray(depth)
+    if np.issubdtype(depth.dtype, np.integer) and depth_scale is None:
+        raise ValueError("integer depth needs depth_scale (metres per unit)")
+    fields: dict[str, np.ndarray] = {
+        "depth": depth,
+        "K": np.asarray(K, dtype=np.float64),
+        "T_world_camera": np.asarray(T_world_camera, dtype=np.float64),
+    }
+    optional = {"depth_scale": depth_scale, "travel_dir": travel_dir, "roi": roi,
+                "timestamp": timestamp, **(extra or {})}
+    for name, value in optional.items():
+        if value is not None:
+            fields[name] = np.asarray(value, dtype=np.float64)
+    path = Path(path)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=compresslevel) as archive:
+        for name, array in fields.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.ascontiguousarray(array),
+                                          allow_pickle=False)
+    return path

@@ -10,10 +10,10 @@ exposure on the PC's monotonic clock and a frame counter. Each frame:
    one, off by `camera.fake.mount_error_*` (a mount the calipers got wrong, for the plane
    calibration to find), and without `camera.plane_correction` (that corrects an estimate);
 4. the frame sensor (`camera.fake.sensor`) makes the depth: `model` ray casts the height map
-   (cellctl.sim.heightmap_render) and the sensor model adds what a real sensor does (range
+   (cellctl.physics.heightmap_render) and the sensor model adds what a real sensor does (range
    noise, quantisation, edge smoothing, the second viewpoint's shadow, dropped pixels:
-   cellctl.sim.sensor_model); `stereo` renders the two IR views and matches them with
-   OpenCV's StereoSGBM (cellctl.sim.stereo), ~10x the cost;
+   cellctl.physics.sensor_model); `stereo` renders the two IR views and matches them with
+   OpenCV's StereoSGBM (cellctl.physics.stereo), ~10x the cost;
 5. the stamp it reports carries `camera.fake.timestamp_jitter_ms` of error, and a share
    `camera.fake.drop_frames` of frames is lost (the counter skips, as a device's does).
 
@@ -29,11 +29,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cellctl.capture.mount import CameraMount, tool_camera_transform
 from cellctl.config.schema import CameraSection
-from cellctl.sim.scene import TrajectoryScene
+from cellctl.physics.scene import TrajectoryScene
 from devices.camera import CameraError, CameraFrame, CameraInfo, CameraTimeout
 from devices.fake_sensor import fake_intrinsics, frame_sensor_for
+from devices.mount import CameraMount, tool_camera_transform
 
 SceneClock = Callable[[float], float]  # PC time (time.monotonic) -> trajectory time
 

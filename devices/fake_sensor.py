@@ -11,11 +11,11 @@ from typing import Protocol
 import numpy as np
 
 from cellctl.config.schema import CameraSection
-from cellctl.sim.depth_render import d405_intrinsics, sr300_intrinsics
-from cellctl.sim.heightmap import HeightMap
-from cellctl.sim.heightmap_render import HeightMapRenderer
-from cellctl.sim.sensor_model import SensorModel, sensor_model_for
-from cellctl.sim.stereo import StereoParams, StereoSensor
+from cellctl.physics.depth_render import d405_intrinsics, sr300_intrinsics
+from cellctl.physics.heightmap import HeightMap
+from cellctl.physics.heightmap_render import HeightMapRenderer
+from cellctl.physics.sensor_model import SensorModel, sensor_model_for
+from cellctl.physics.stereo import StereoParams, StereoSensor
 
 
 def fake_intrinsics(camera: CameraSection) -> np.ndarray:

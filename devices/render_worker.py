@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from cellctl.config.schema import CameraSection
-from cellctl.sim.heightmap import HeightMap
+from cellctl.physics.heightmap import HeightMap
 from devices.camera import CameraError
 from devices.fake_sensor import frame_sensor_for
 

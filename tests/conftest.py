@@ -21,7 +21,7 @@ from leaks import (  # noqa: F401
     pytest_runtest_makereport,
 )
 
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 
 # multiprocessing's resource tracker (the fake camera's render worker shares memory with it)
 # is one process per interpreter, with a pipe open for the interpreter's life: started here,

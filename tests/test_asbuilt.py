@@ -13,16 +13,16 @@ from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.plan import planned_surfaces, surface_on
 from cellctl.asbuilt.truth import map_vs_truth, truth_layers
 from cellctl.asbuilt.worker import FusionWorker
-from cellctl.capture.mount import CameraMount
 from cellctl.cli import main
 from cellctl.config import load_settings
 from cellctl.link.jobs import Job
 from cellctl.link.motion import TOOL_DOWN, plan_job
-from cellctl.sim.depth_render import d405_intrinsics
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.heightmap_render import HeightMapRenderer
-from cellctl.sim.process import BeadRecord
+from cellctl.physics.depth_render import d405_intrinsics
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.heightmap_render import HeightMapRenderer
+from cellctl.physics.process import BeadRecord
 from cellctl.store import RunStore, layer_map_blobs
+from devices.mount import CameraMount
 
 K = d405_intrinsics()
 MOUNT = CameraMount(load_settings(None, []).camera)

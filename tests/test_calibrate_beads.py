@@ -14,7 +14,7 @@ from cellctl.bead_calibration import ReferenceBead, measure_reference, read_refe
 from cellctl.cli import main
 from cellctl.config import Settings, load_settings
 from cellctl.evaluation.stereo_beads import benchmark_cases, render_case
-from cellctl.sim.depth_render import write_frame_npz
+from cellctl.inputs import write_frame_npz
 
 REF_CASES = benchmark_cases(4, seed=7)  # calibration beads
 HELD_CASES = benchmark_cases(6)  # others (the benchmark's first six)

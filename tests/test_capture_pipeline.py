@@ -21,8 +21,8 @@ from cellctl.evaluation.control import FLOW, GAIN, HEIGHT, SPEED, WIDTH
 from cellctl.faults import FaultLog
 from cellctl.link.jobs import Job
 from cellctl.link.motion import plan_job
+from cellctl.physics.process import ProcessSim
 from cellctl.sim.closed_loop import run_closed_loop
-from cellctl.sim.process import ProcessSim
 
 # two beads far apart (no neighbour), laid with a cosine section: the shape the run learns
 # differs from the parabola it starts with

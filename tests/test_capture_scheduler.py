@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cellctl.capture.mount import CameraMount
 from cellctl.capture.scheduler import CaptureScheduler, FrameVerdict, GapReason
 from cellctl.capture.track import BeadInfo
 from cellctl.config import load_settings
@@ -14,9 +13,10 @@ from cellctl.link.clock import ClockEstimator
 from cellctl.link.jobs import Job
 from cellctl.link.motion import plan_job
 from cellctl.link.pose_buffer import PoseBuffer, PoseSample
+from cellctl.physics.depth_render import d405_intrinsics
 from cellctl.sim.capture_sim import SimTiming, camera_info_for, simulate_capture
-from cellctl.sim.depth_render import d405_intrinsics
 from devices.camera import CameraFrame
+from devices.mount import CameraMount
 
 K = d405_intrinsics()
 

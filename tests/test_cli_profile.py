@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from cellctl.cli import main
+from cellctl.inputs import write_frame_npz
 from cellctl.log import configure_logging, get_logger
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, render_depth, write_frame_npz
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics, render_depth
 
 KEYS = {"width_mm", "height_mm", "mean_height_mm", "centre_mm", "left_edge_mm", "right_edge_mm",
         "area_mm2", "fill", "ok", "reason", "y_mm", "source"}

@@ -9,8 +9,8 @@ import numpy as np
 from cellctl.config import load_settings
 from cellctl.evaluation.control import GAIN, bead_job
 from cellctl.link.motion import plan_job
+from cellctl.physics.process import ProcessSim, step
 from cellctl.sim.closed_loop import run_closed_loop, width_errors
-from cellctl.sim.process import ProcessSim, step
 
 
 def test_feedback_through_the_camera_removes_a_viscosity_step() -> None:

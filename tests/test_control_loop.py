@@ -8,8 +8,8 @@ import pytest
 
 from cellctl.config import load_settings
 from cellctl.control.flow import ControllerParams, FlowController
-from cellctl.control.loop import ControlLoop
 from cellctl.faults import FaultLog
+from cellctl.service.control_loop import ControlLoop
 from devices.fake_actuator import FakeActuator
 
 
@@ -151,7 +151,7 @@ async def test_every_write_is_bounded_by_the_driver_too() -> None:
 
 def make_gated(speed: list, **gate):
     """A loop whose robot waits after BEAD_START: `speed[0]` is what the poses say now."""
-    from cellctl.control.loop import StartGate
+    from cellctl.service.control_loop import StartGate
 
     cfg = load_settings(None, []).actuator
     valve, faults, clock, sent = FakeActuator(cfg), FaultLog(), Clock(), []

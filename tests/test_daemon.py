@@ -22,10 +22,10 @@ import pytest
 from cellctl.config import load_settings
 from cellctl.faults import FaultLog
 from cellctl.link.motion import plan_job
+from cellctl.physics.scene import TrajectoryScene
 from cellctl.service.daemon import CellDaemon, StartupError
 from cellctl.service.notify import SystemdNotifier
 from cellctl.sim.scenarios import cell_job
-from cellctl.sim.scene import TrajectoryScene
 from cellctl.store import RunStore, runs
 from devices.fake_actuator import FakeActuator
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm

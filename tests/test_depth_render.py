@@ -1,4 +1,4 @@
-"""The analytic depth renderer (cellctl.sim.depth_render) against exact intersections."""
+"""The analytic depth renderer (cellctl.physics.depth_render) against exact intersections."""
 
 from __future__ import annotations
 
@@ -7,15 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from cellctl.inputs import load_frame
-from cellctl.sim.beads import Bead, Surface
-from cellctl.sim.depth_render import (
+from cellctl.inputs import load_frame, write_frame_npz
+from cellctl.physics.beads import Bead, Surface
+from cellctl.physics.depth_render import (
     camera_looking_down,
     d405_intrinsics,
     ray_depths,
     render_depth,
     sr300_intrinsics,
-    write_frame_npz,
 )
 from tests import ray_truth
 

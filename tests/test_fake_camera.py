@@ -8,15 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from cellctl.capture.mount import CameraMount
 from cellctl.config import load_settings
 from cellctl.link.jobs import Job
 from cellctl.link.motion import plan_job
+from cellctl.physics.scene import TrajectoryScene
 from cellctl.profiler.frame import profile_frame
-from cellctl.sim.scene import TrajectoryScene
 from devices.camera import CameraError, CameraTimeout, DepthCamera
 from devices.factory import make_camera
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
+from devices.mount import CameraMount
 
 JOB = Job.model_validate({"name": "one", "speed_mm_s": 20.0, "width_mm": 6.0, "layers": [
     {"height_mm": 2.0, "beads": [{"id": 1, "points": [[0, 0], [0, 60]]}]}]})

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cellctl.control.flow import ControllerParams, FlowController
-from cellctl.sim.process import ProcessSim, clog, drift, step
+from cellctl.physics.process import ProcessSim, clog, drift, step
 
 PARAMS = ControllerParams(u_min=0.0, u_max=6.0, u_safe=0.0, lag_s=0.15, dead_time_s=0.05)
 AREA = 8.0  # 6 x 2 mm parabolic

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from cellctl.physics.beads import Bead, Surface
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics, render_depth
 from cellctl.profiler import PARABOLIC, ProfilerParams
 from cellctl.profiler.frame import crop_box, frame_slice_points, profile_frame, slice_geometry
-from cellctl.sim.beads import Bead, Surface
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, render_depth
 from devices.camera import CameraFrame
 
 W, H = 848, 480

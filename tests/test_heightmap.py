@@ -1,4 +1,4 @@
-"""The scene raster (cellctl.sim.heightmap): rasterising surfaces, and beads painted onto it."""
+"""The scene raster (cellctl.physics.heightmap): rasterising surfaces, and beads painted onto it."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from cellctl.sim.beads import SHAPES, Surface, unit_section
-from cellctl.sim.heightmap import HeightMap, deposit_bead
+from cellctl.physics.beads import SHAPES, Surface, unit_section
+from cellctl.physics.heightmap import HeightMap, deposit_bead
 
 
 def cell_xy(hm: HeightMap) -> tuple[np.ndarray, np.ndarray]:

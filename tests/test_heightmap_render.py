@@ -1,4 +1,4 @@
-"""The fast HeightMap ray caster (cellctl.sim.heightmap_render) against closed forms and
+"""The fast HeightMap ray caster (cellctl.physics.heightmap_render) against closed forms and
 against the exact renderer.
 
 Measured here (D405 intrinsics, camera 0.12 m up; a window of the 848x480 image around the
@@ -20,10 +20,10 @@ import math
 import numpy as np
 import pytest
 
-from cellctl.sim.beads import Bead, Surface
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, ray_depths
-from cellctl.sim.heightmap import HeightMap
-from cellctl.sim.heightmap_render import HeightMapRenderer
+from cellctl.physics.beads import Bead, Surface
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics, ray_depths
+from cellctl.physics.heightmap import HeightMap
+from cellctl.physics.heightmap_render import HeightMapRenderer
 from tests import ray_truth
 
 FULL_W, FULL_H = 848, 480

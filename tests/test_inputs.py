@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cellctl.inputs import InputError, expand_paths, load_cloud, load_frame
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics
 
 K = d405_intrinsics(64, 48)
 T = camera_looking_down(0.12)

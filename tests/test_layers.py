@@ -1,5 +1,5 @@
 """The layers of pyproject.toml's [tool.importlinter] hold (issue 18): no module imports from
-a layer above its own beyond the arrows already listed there, and the profiler stays pure
+a layer above its own, none is excused, and the profiler and the control law stay pure
 computation. A new arrow up fails here with its name and line."""
 
 from __future__ import annotations
@@ -17,6 +17,16 @@ def test_no_import_runs_up_a_layer() -> None:
                           timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0 broken" in done.stdout
+
+
+def test_no_arrow_up_is_excused() -> None:
+    """An `ignored_imports` entry would let an arrow up pass the contract unseen."""
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    excused = {c["name"]: c[k] for c in tool["contracts"]
+               for k in ("ignored_imports", "ignore_imports") if c.get(k)}
+    assert not excused, excused
 
 
 def _circles(edges: dict[str, set[str]]) -> list[list[str]]:

@@ -1,4 +1,4 @@
-"""The tool pose as a transform (cellctl/capture/mount.py): the written-out quaternion matrix
+"""The tool pose as a transform (devices/mount.py): the written-out quaternion matrix
 is scipy's, normalised as scipy normalises, and a quaternion with no rotation is refused."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cellctl.capture.mount import world_tool_transform
+from devices.mount import world_tool_transform
 
 
 def test_the_pose_matrix_is_scipys_for_any_quaternion() -> None:

@@ -12,7 +12,6 @@ from cellctl.asbuilt.live import LiveFusion
 from cellctl.asbuilt.next_layer import best_factor, layer_scales, next_layer_scales
 from cellctl.asbuilt.plan import planned_surfaces
 from cellctl.asbuilt.worker import FusionWorker
-from cellctl.capture.mount import CameraMount
 from cellctl.commands.status import render
 from cellctl.config import load_settings
 from cellctl.control.geometry import GeometryCorrection
@@ -21,9 +20,10 @@ from cellctl.link.jobs import Job
 from cellctl.link.motion import TOOL_DOWN, plan_job
 from cellctl.link.protocol import BeadEnd, BeadStart, JobStart
 from cellctl.link.server import pose_state
-from cellctl.sim.depth_render import d405_intrinsics
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.heightmap_render import HeightMapRenderer
+from cellctl.physics.depth_render import d405_intrinsics
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.heightmap_render import HeightMapRenderer
+from devices.mount import CameraMount
 
 PITCH = 7.0
 K = d405_intrinsics()

@@ -1,4 +1,4 @@
-"""The deposition process model (cellctl/sim/process.py)."""
+"""The deposition process model (cellctl/physics/process.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cellctl.sim.process import ProcessSim, clog, drift, step
+from cellctl.physics.process import ProcessSim, clog, drift, step
 
 
 def test_steady_state_area_is_gain_times_flow_over_speed_with_the_target_aspect() -> None:
@@ -58,7 +58,7 @@ def test_a_bead_beside_a_neighbour_grows_until_it_has_added_its_own_area() -> No
     section grows so the material added above what was there is its own area."""
     import numpy as np
 
-    from cellctl.sim.scene import ACROSS_MM, overlap_scale
+    from cellctl.physics.scene import ACROSS_MM, overlap_scale
 
     x = ACROSS_MM
     assert overlap_scale(np.zeros_like(x), x, 6.0, 2.0) == 1.0  # nothing in the way
@@ -120,8 +120,8 @@ def _open_loop(process, traj, dt: float = 0.004, wait_s: float = 0.2) -> None:
 def test_the_ends_are_scored_beside_the_windowed_width() -> None:
     """width_start_error_mm / width_end_error_mm: mean |laid - target| over each bead's first
     and last bead width, the part laid_errors' window leaves out (issue 14)."""
+    from cellctl.physics.process import BeadRecord
     from cellctl.sim.cell import end_errors, laid_errors
-    from cellctl.sim.process import BeadRecord
     from cellctl.sim.scenarios import scenario_trajectory
 
     traj = scenario_trajectory("nominal")
@@ -143,8 +143,8 @@ def test_the_ends_are_scored_beside_the_windowed_width() -> None:
 def test_the_worst_bead_and_the_end_slices_are_scored_against_what_was_laid() -> None:
     """Issue 14's numbers as the summary reports them: the worst |laid - target| / target in
     the scored window, and the ok end slices' measured - laid width."""
+    from cellctl.physics.process import BeadRecord
     from cellctl.sim.cell import end_slice_errors, worst_relative_width
-    from cellctl.sim.process import BeadRecord
     from cellctl.sim.scenarios import scenario_trajectory
 
     traj = scenario_trajectory("nominal")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import PARABOLIC, profile_slice
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 
 
 def _pair(rng, pitch, groove_fill=0.0, hint=None, shape=None):

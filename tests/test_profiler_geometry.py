@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import PRESETS, ProfilerParams, profile_cloud, profile_slice
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 from tests.conftest import bead_slice
 
 

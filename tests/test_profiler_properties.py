@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import PRESETS, ProfilerParams, profile_slice
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 
 PARAMS = (ProfilerParams(), ProfilerParams(method="gradient"))
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import PRESETS, ProfilerParams, profile_slice
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 from tests.conftest import bead_slice
 
 

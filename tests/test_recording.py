@@ -49,7 +49,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 
 def test_the_live_run_measures_every_mark_and_records_what_it_was_fed(recorded) -> None:
     out, summary = recorded
-    live = open_recording(out).live_results()
+    live = open_recording(out).live_measurements()
     slices = [r for r in live if r["type"] == "slice"]
     gaps = [r for r in live if r["type"] == "gap"]
     # bead 1: 60 mm (a corner blended off 0.4 mm) -> marks 0..57.5; bead 2: 40 mm -> 0..40
@@ -120,9 +120,14 @@ def test_replay_gives_the_live_results_record_for_record(recorded, capsys) -> No
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["matches_live"] is True
     assert result["slices"] == result["live_slices"] > 0
-    live = open_recording(out).live_results()
+    live = open_recording(out).live_measurements()
     again = [json.loads(t) for t in (out / "replay.jsonl").read_text().splitlines()]
     assert again == live
+    # the recording keeps what the daemon added (the flow command in force: none here, since
+    # `cellctl record` measures without control), the replay leaves it out
+    written = open_recording(out).live_results()
+    assert all(r["flow_cmd"] is None for r in written if r["type"] == "slice")
+    assert not any("flow_cmd" in r for r in again)
 
 
 def test_replay_with_other_settings_reprocesses_and_says_it_differs(recorded, tmp_path,

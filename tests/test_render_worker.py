@@ -10,8 +10,8 @@ import numpy as np
 
 from cellctl.config import load_settings
 from cellctl.link.motion import plan_job
+from cellctl.physics.scene import TrajectoryScene
 from cellctl.sim.scenarios import cell_job
-from cellctl.sim.scene import TrajectoryScene
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
 
 SHARED: set[str] = set()  # the shared-memory blocks the render workers made

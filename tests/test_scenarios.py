@@ -131,7 +131,9 @@ def _check(expect: dict, r: CellResult, db: Path) -> None:
         for cause in expect.get("corrections", []):
             assert cause in causes, (cause, causes)
         for cause in expect.get("corrections_absent", []):
-            assert cause not in causes, (cause, causes)
+            # the stored details say which bead, at what pitch and against which reference
+            assert cause not in causes, (cause, [d for (d,) in con.execute(
+                "SELECT detail FROM corrections WHERE cause = ? LIMIT 12", (cause,))], summary)
         assert con.execute("SELECT COUNT(*) FROM slices WHERE flow_cmd IS NULL").fetchone()[0] == 0
         # each slice that corrected the flow carries its latency from frame to actuator write
         stamped = [x for (x,) in con.execute(

@@ -12,11 +12,11 @@ from cellctl.bead_calibration import CalibrationError, MeasuredBead, ReferenceBe
 from cellctl.cli import main
 from cellctl.config import ConfigError, Settings, load_settings
 from cellctl.evaluation.stereo_beads import StereoBeadCase, render_case
+from cellctl.physics.depth_render import camera_looking_down
 from cellctl.profiler.frame import frame_slice_points, profile_frame
 from cellctl.profiler.result import SliceProfile
 from cellctl.profiler.sensor import SensorParams, SensorTerms, SensorView, correct, raw_previous, view_of
 from cellctl.profiler.slice import profile_slice
-from cellctl.sim.depth_render import camera_looking_down
 
 CASE = StereoBeadCase("parabolic", 7.0, 3.0, 120.0, "across", 5, seed=3)
 

@@ -1,4 +1,4 @@
-"""The depth sensor model (cellctl.sim.sensor_model): quantisation, range-squared noise,
+"""The depth sensor model (cellctl.physics.sensor_model): quantisation, range-squared noise,
 shadows beside steps on the documented side, edge blur, dropout, range limits."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.heightmap_render import HeightMapRenderer
-from cellctl.sim.sensor_model import SensorModel, sensor_model_for
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.heightmap_render import HeightMapRenderer
+from cellctl.physics.sensor_model import SensorModel, sensor_model_for
 
 W, H = 848, 480
 K = d405_intrinsics(W, H)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cellctl.link.jobs import Bead
+from cellctl.physics.process import BeadRecord, ProcessSim
 from cellctl.sim.laid import STEP_MM, laid_samples, store_laid
-from cellctl.sim.process import BeadRecord, ProcessSim
 from cellctl.store import RunStore, laid_rows
 
 
@@ -80,8 +80,8 @@ def test_the_laid_width_is_what_the_painted_pieces_cover_a_start_blobs_cap_inclu
     bead's start (8.5 mm: the flow came up while the tool waited) reaches over its first mm
     with its cap. `footprint` gives what the painted surface covers: here checked against
     the very raster deposit_bead paints."""
-    from cellctl.sim.heightmap import HeightMap, deposit_bead
-    from cellctl.sim.process import footprint
+    from cellctl.physics.heightmap import HeightMap, deposit_bead
+    from cellctl.physics.process import footprint
 
     pieces = np.array([[0.0, 0.2, 8.5, 2.4], [0.2, 0.5, 6.6, 2.1]]
                       + [[s, s + 0.3, 6.0, 2.0] for s in np.arange(0.5, 20.0, 0.3)])

@@ -1,4 +1,4 @@
-"""The stereo camera (cellctl.sim.stereo): depth from two rendered IR views through OpenCV's
+"""The stereo camera (cellctl.physics.stereo): depth from two rendered IR views through OpenCV's
 real matcher. A flat plate comes back at its distance; a step leaves its occlusion hole on
 the side the right imager (+x) cannot see; the config switches the fake camera's sensor and
 refuses bad values; the render worker gives the thread's frames; the benchmark generator is
@@ -13,11 +13,11 @@ from cellctl.config import ConfigError, Settings, load_settings
 from cellctl.evaluation.stereo_beads import StereoBeadCase, measure, render_case
 from cellctl.inputs import load_frame
 from cellctl.link.motion import plan_job
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics
-from cellctl.sim.heightmap import HeightMap
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics
+from cellctl.physics.heightmap import HeightMap
+from cellctl.physics.scene import TrajectoryScene
+from cellctl.physics.stereo import StereoParams, StereoSensor, disparity_range, right_imager_pose
 from cellctl.sim.scenarios import cell_job
-from cellctl.sim.scene import TrajectoryScene
-from cellctl.sim.stereo import StereoParams, StereoSensor, disparity_range, right_imager_pose
 from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
 from devices.fake_sensor import ModelSensor
 

@@ -37,7 +37,7 @@ from cellctl.asbuilt.fusion import HeightFusion
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.plan import planned_surfaces
 from cellctl.link.motion import Trajectory, path_length, points_along
-from cellctl.sim.beads import unit_section
+from cellctl.physics.beads import unit_section
 
 STEP_MM = 0.5  # along each bead
 ACROSS_MM = 0.25  # across it

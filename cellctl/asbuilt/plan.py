@@ -11,7 +11,7 @@ import numpy as np
 
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.link.motion import Trajectory
-from cellctl.sim.heightmap import HeightMap, deposit_bead
+from cellctl.physics.heightmap import HeightMap, deposit_bead
 
 FINE_MM = 0.1
 

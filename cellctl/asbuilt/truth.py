@@ -13,9 +13,9 @@ import numpy as np
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.plan import FINE_MM, surface_on
 from cellctl.link.motion import Trajectory
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.process import BeadRecord
-from cellctl.sim.scene import surface_along
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.process import BeadRecord
+from cellctl.physics.scene import surface_along
 
 MARGIN_MM = 10.0
 MATERIAL_MM = 0.05  # a true surface this far above the plate is material laid

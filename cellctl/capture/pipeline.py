@@ -26,7 +26,6 @@ from cellctl.capture.bead_ends import (
     uniform_reason,
 )
 from cellctl.capture.layer_tops import LayerTops
-from cellctl.capture.mount import CameraMount
 from cellctl.capture.nearest import NearestPoints
 from cellctl.capture.scheduler import Capture, CaptureScheduler, FrameVerdict, Gap
 from cellctl.capture.surface import SurfaceMemory
@@ -40,6 +39,7 @@ from cellctl.profiler.result import SliceProfile, failed
 from cellctl.profiler.shapes import PARABOLIC, BeadShape
 from cellctl.profiler.slice import fixed_shape
 from devices.camera import CameraFrame, CameraInfo
+from devices.mount import CameraMount
 
 Sink = Callable[[dict[str, Any]], None]
 NEIGHBOUR_REACH = 2.0  # a neighbour further than this many target widths is not one

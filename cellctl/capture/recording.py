@@ -36,16 +36,20 @@ from typing import IO, Any
 import numpy as np
 
 from cellctl.config.schema import Settings
+from cellctl.inputs import write_frame_npz
 from cellctl.link.pose_buffer import PoseSample
 from cellctl.link.protocol import Message
 from cellctl.log import get_logger
-from cellctl.sim.depth_render import write_frame_npz
 from devices.camera import CameraFrame, CameraInfo
 
 log = get_logger("cellctl.recording")
 FORMAT = "cellctl-recording/1"
 _WRITER_BACKLOG = 64  # frames waiting for compression before new ones are not stored
 
+
+# what the capture service's sink adds to a record before it is recorded: the daemon's
+# feedback (service/feedback.py) stamps the flow command in force when it was measured
+SINK_KEYS = ("flow_cmd",)
 
 class RecordingError(Exception):
     """A recording that cannot be read, with the file and what is wrong."""
@@ -173,10 +177,16 @@ class Recording:
                     return  # the last line of a recording cut off by a crash
 
     def live_results(self) -> list[dict[str, Any]]:
+        """The records as the live run wrote them, with what its sink added (SINK_KEYS)."""
         path = self.dir / "slices.jsonl"
         if not path.exists():
             return []
         return [json.loads(t) for t in path.read_text(encoding="utf-8").splitlines() if t]
+
+    def live_measurements(self) -> list[dict[str, Any]]:
+        """The live records as the pipeline made them, without SINK_KEYS: what a replay,
+        which has no controller, computes again."""
+        return [{k: v for k, v in r.items() if k not in SINK_KEYS} for r in self.live_results()]
 
     def frame(self, line: dict[str, Any], info: CameraInfo) -> CameraFrame:
         """The CameraFrame a `frame` line stands for; its depth from the file, or an empty

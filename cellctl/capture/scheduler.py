@@ -26,13 +26,13 @@ from enum import Enum, StrEnum
 
 import numpy as np
 
-from cellctl.capture.mount import CameraMount
 from cellctl.capture.track import BeadInfo, BeadTrack, Mark
 from cellctl.config.schema import CaptureSection
 from cellctl.link.pose_buffer import PoseBuffer, PoseMiss
 from cellctl.profiler.frame import SliceGeometry, slice_in_view
 from cellctl.profiler.params import ProfilerParams
 from devices.camera import CameraFrame, CameraInfo
+from devices.mount import CameraMount
 
 END_LINGER_S = 2.0  # after BEAD_END, a bead's last marks may still be measured this long
 

@@ -134,8 +134,7 @@ def _host_port(option: str, text: str, example_port: int) -> tuple[str, int] | N
 
 
 def run_valve(args: argparse.Namespace, settings: Settings) -> int:
-    import signal
-
+    from cellctl.service.signals import stop_on_signals
     from devices.fake_valve import FakeValve, parse_fault
 
     cfg = settings.actuator
@@ -156,9 +155,6 @@ def run_valve(args: argparse.Namespace, settings: Settings) -> int:
 
     async def serve() -> int:
         stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
         try:
             await valve.start()
         except (OSError, RuntimeError) as exc:
@@ -172,7 +168,8 @@ def run_valve(args: argparse.Namespace, settings: Settings) -> int:
                  else "no heartbeat watchdog")
               + (f"; faults: {', '.join(args.fault)}" if args.fault else ""), flush=True)
         try:
-            await stop.wait()
+            with stop_on_signals(stop):
+                await stop.wait()
         finally:
             await valve.close()
         print(f"requests {valve.requests}, setpoint writes "

@@ -22,8 +22,7 @@ from cellctl.config import Settings
 from cellctl.inputs import InputError, expand_paths, load_cloud, load_frame
 from cellctl.log import get_logger
 from cellctl.profiler import ProfilerParams, SliceProfile, profile_slices, tile_slices
-from cellctl.profiler.learner import ShapeLearner
-from cellctl.profiler.slice import fixed_shape
+from cellctl.profiler.bead import measure_bead
 
 log = get_logger("cellctl.profile")
 
@@ -109,34 +108,6 @@ def _profile_frames(paths: list[Path], params: ProfilerParams, correction: np.nd
                                                 args.neighbour_mm), strict=True):
         _emit(frame.source, [prof], args.json)
     return failures
-
-
-def measure_bead(frames: list, params: ProfilerParams, correction: np.ndarray,
-                 neighbour_mm: float | None = None) -> list[SliceProfile]:
-    """One bead's frames (cellctl.inputs.DepthFrame) in order, as `cellctl profile` measures
-    them: a first pass learns the shape, a second measures (each frame warm-started from the
-    one before). Shared with `cellctl calibrate beads`, so it calibrates what profile reads."""
-    from cellctl.profiler.frame import profile_frame
-
-    shape = fixed_shape(params)
-
-    def measure(frame, shape_, previous):
-        return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
-                             travel_dir=frame.travel_dir, roi=frame.roi,
-                             plane_correction=correction, shape=shape_, previous=previous,
-                             neighbour_hint_mm=neighbour_mm)
-
-    if shape is None and params.method == "fit":
-        learner = ShapeLearner(window=max(len(frames), 1))
-        for frame in frames:
-            learner.observe(measure(frame, None, None))
-        shape = learner.shape()
-    previous, out = None, []
-    for frame in frames:
-        prof = measure(frame, shape, previous)
-        previous = prof if prof.ok else None
-        out.append(prof)
-    return out
 
 
 def _emit(source: str, profiles: list[SliceProfile], as_json: bool) -> None:

@@ -1,12 +1,18 @@
-"""`cellctl record --out DIR`: run the capture path live and keep everything it was fed.
+"""`cellctl record --out DIR`: the daemon measuring without control, keeping everything its
+capture path was fed.
 
 With `camera.driver: fake` (the embedded default) this is the simulated cell: a fake IRC5
 streams `--job` over TCP to the daemon's robot link, and the fake camera renders the part it
 lays; with a real camera and robot it records what they send. Either way DIR holds the
 settings, the pose stream and job events, the frames that yielded slices (all of them with
 --all-frames) and the slices measured live, which also go into the cell's run database
-(`store.path`, one commit per slice); `cellctl replay DIR` computes them again. Stops
-at the job's end (simulated cell), after --for-s, or on SIGINT/SIGTERM.
+(`store.path`); `cellctl replay DIR` computes them again. Stops at the job's end (simulated
+cell), after --for-s, or on SIGINT/SIGTERM.
+
+It is the daemon (`CellDaemon`) with recording on and no actuator, not a wiring of its own:
+the same link, capture path, fault log and store as `cellctl run`, so what is recorded is what
+the daemon sees. The simulated robot is told the daemon's port once its link listens (any
+free port: a daemon running beside it keeps its own).
 """
 
 from __future__ import annotations
@@ -14,18 +20,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
-import signal
 import sys
 from pathlib import Path
 
-from cellctl.capture.service import CaptureService
 from cellctl.config import ConfigError, Settings
 from cellctl.config.loader import default_job_path
 from cellctl.faults import FaultLog
-from cellctl.link.server import RobotLink, pose_state
 from cellctl.log import get_logger
-from cellctl.store import RunStore
+from cellctl.service.daemon import CellDaemon, StartupError
+from cellctl.service.signals import stop_on_signals
+from cellctl.store import RunStore, StoreError
 from devices.camera import CameraError
 
 log = get_logger("cellctl.record")
@@ -63,7 +69,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     try:
         summary = asyncio.run(record(settings, out, args.job, args.for_s, args.all_frames,
                                      args.time_scale))
-    except (CameraError, ConfigError, OSError) as exc:
+    except (CameraError, ConfigError, OSError, StoreError, StartupError) as exc:
         print(f"cellctl: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(summary) if args.json else
@@ -73,80 +79,68 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 async def record(settings: Settings, out: Path, job_file: str | None, for_s: float | None,
                  all_frames: bool, time_scale: float = 1.0) -> dict:
+    """The daemon, measuring and recording to `out`, until the simulated job ends, `for_s`
+    passes or SIGINT/SIGTERM; its summary. A device that does not start raises StartupError
+    (its fault already logged)."""
     from devices.factory import make_camera
 
+    robot = None
+    if settings.camera.driver == "fake":
+        robot, scene = _simulated_cell(settings, job_file, time_scale)
+        camera = make_camera(settings.camera, scene=scene, scene_clock=robot.program_time)
+    else:
+        camera = make_camera(settings.camera)
     faults = FaultLog()
-    clock, buffer = pose_state(settings.robot)
-    service: CaptureService | None = None
-    link = RobotLink(settings.robot, faults, buffer=buffer, clock=clock,
-                     on_event=lambda m: service and service.on_robot_event(m),
-                     on_pose=lambda s: service and service.on_pose(s),
-                     on_session=lambda: service and service.on_session())
-    await link.start()
+    store = RunStore(settings.store.path, cell=settings.cell.name,
+                     settings=settings.model_dump(mode="json", by_alias=True),
+                     durable=settings.store.durable, note=f"cellctl record --out {out}")
+    daemon = CellDaemon(settings, camera=camera, actuator=None, store=store, faults=faults,
+                        robot_port=0 if robot is not None else None,
+                        record_to=out, record_all_frames=all_frames)
+    await daemon.start()  # StartupError: what came up is shut down again
+    stop = asyncio.Event()
+    daemon_run = asyncio.create_task(daemon.run(stop), name="daemon")
     robot_task: asyncio.Task | None = None
     try:
-        if settings.camera.driver == "fake":
-            robot, scene = _simulated_cell(settings, job_file, link.port, time_scale)
-            robot_task = asyncio.create_task(robot.run(), name="fake-robot")
-            camera = make_camera(settings.camera, scene=scene, scene_clock=robot.program_time)
-        else:
-            camera = make_camera(settings.camera)
-        service = CaptureService(settings, buffer, camera, faults, record_to=str(out),
-                                 record_all_frames=all_frames)
-        try:
-            await service.start()
-        except CameraError as exc:
-            faults.raise_fault("CAMERA_UNAVAILABLE", str(exc), "nothing recorded")
-            raise
-        service.store = RunStore(settings.store.path, cell=settings.cell.name,
-                                 settings=settings.model_dump(mode="json", by_alias=True),
-                                 durable=settings.store.durable,
-                                 note=f"cellctl record --out {out}")
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, stop.set)
-        capture = asyncio.create_task(service.run(stop), name="capture")
-        waits = [asyncio.create_task(stop.wait())]
-        if robot_task is not None:
-            waits.append(robot_task)
-        done, _ = await asyncio.wait(waits + [capture], timeout=for_s,
-                                     return_when=asyncio.FIRST_COMPLETED)
-        if robot_task in done:
-            await asyncio.sleep(LINGER_S)
-        stop.set()
-        await capture
-        for task in waits:
-            if not task.done():
-                task.cancel()
+        with stop_on_signals(stop):
+            waits = [asyncio.create_task(stop.wait()), daemon_run]
+            if robot is not None:
+                robot.cfg = dataclasses.replace(robot.cfg, port=daemon.link.port)
+                robot_task = asyncio.create_task(robot.run(), name="fake-robot")
+                waits.append(robot_task)
+            done, _ = await asyncio.wait(waits, timeout=for_s, return_when=asyncio.FIRST_COMPLETED)
+            if robot_task in done:
+                await asyncio.sleep(LINGER_S)
+            stop.set()
+            with contextlib.suppress(asyncio.CancelledError):
+                await daemon_run
+            waits[0].cancel()
     finally:
+        stop.set()
         if robot_task is not None and not robot_task.done():
             robot_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await robot_task
-        if service is not None:
-            await service.close()
-            if service.store is not None:
-                service.store.finish()
-        await link.close()
-    snapshot = service.snapshot()
-    return {"recording": str(out), "run_db": str(settings.store.path),
-            "run_id": service.store.run_id if service.store else None, **snapshot,
-            "poses": link.metrics.poses,
-            "events": link.metrics.events, "faults": dict(faults.counts)}
+        await daemon.shutdown()
+    assert daemon.capture is not None
+    m = daemon.link.metrics
+    return {"recording": str(out), "run_db": str(store.path), "run_id": store.run_id,
+            **daemon.capture.snapshot(), "poses": m.poses, "events": m.events,
+            "faults": dict(faults.counts)}
 
 
-def _simulated_cell(settings: Settings, job_file: str | None, port: int, time_scale: float):
+def _simulated_cell(settings: Settings, job_file: str | None, time_scale: float):
+    """The fake IRC5 running the job, and the scene the fake camera renders; the robot's port
+    is the daemon's, set once its link listens."""
     from cellctl.link.jobs import load_job
     from cellctl.link.motion import plan_job
-    from cellctl.sim.scene import TrajectoryScene
+    from cellctl.physics.scene import TrajectoryScene
     from devices.fake_camera import footprint_margin_mm
     from devices.fake_irc5 import FakeIRC5, FakeRobotConfig
 
     job = load_job(job_file or default_job_path())
     traj = plan_job(job)
-    robot = FakeIRC5(traj, FakeRobotConfig(host=settings.robot.listen_host, port=port,
+    robot = FakeIRC5(traj, FakeRobotConfig(host=settings.robot.listen_host, port=0,
                                            time_scale=time_scale))
     scene = TrajectoryScene(traj, raster_mm=settings.camera.fake.raster_mm,
                             margin_mm=footprint_margin_mm(settings.camera, job.travel_lift_mm))

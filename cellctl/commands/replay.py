@@ -19,6 +19,7 @@ from cellctl.capture.replay import replay
 from cellctl.config import ConfigError, Settings
 from cellctl.config.loader import settings_from_data
 
+MISSING = "(missing)"
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
     p = sub.add_parser("replay", parents=[parent], help="re-process a recording",
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     except (RecordingError, ConfigError, OSError) as exc:
         print(f"cellctl: {exc}", file=sys.stderr)
         return 2
-    live = rec.live_results()
+    live = rec.live_measurements()
     same = live == records
     result = {"recording": str(rec.dir), "out": str(out_path), "poses": summary.poses,
               "events": summary.events, "frame_offers": summary.offers,
@@ -65,6 +66,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 def _first_difference(live: list[dict], again: list[dict]) -> str:
     for i, (a, b) in enumerate(zip(live, again, strict=False)):
         if a != b:
-            keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            return f"record {i}: {', '.join(f'{k} {a.get(k)!r} -> {b.get(k)!r}' for k in keys[:4])}"
+            keys = sorted(k for k in set(a) | set(b) if k not in a or k not in b or a[k] != b[k])
+            moved = (f"{k} {a.get(k, MISSING)!r} -> {b.get(k, MISSING)!r}" for k in keys[:4])
+            return f"record {i}: {', '.join(moved)}"
     return f"live has {len(live)} records, replay {len(again)}"

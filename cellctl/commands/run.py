@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import gc
 import json
-import signal
 import sys
 from pathlib import Path
 from typing import IO
@@ -69,6 +67,7 @@ async def serve(settings: Settings, for_s: float | None = None) -> int:
     from cellctl.config.errors import ConfigError
     from cellctl.service.daemon import CellDaemon, StartupError, planned_job
     from cellctl.service.notify import SystemdNotifier
+    from cellctl.service.signals import stop_on_signals
     from cellctl.store import RunStore, StoreError
     from devices.camera import CameraError
     from devices.factory import make_actuator, make_camera
@@ -104,29 +103,24 @@ async def serve(settings: Settings, for_s: float | None = None) -> int:
                         control_socket=settings.service.control_socket, on_frame=recorder,
                         plan=plan)
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
     try:
-        try:
-            await daemon.start()
-        except StartupError:
-            return 1
-        # What start-up allocated lives as long as the daemon: freeze it, so the collector's
-        # full passes skip it and stop showing up as millisecond stalls in the pose path.
-        gc.collect()
-        gc.freeze()
-        if for_s:
-            loop.call_later(for_s, stop.set)
-        try:
-            await daemon.run(stop)
-        finally:
-            await daemon.shutdown()
+        with stop_on_signals(stop):
+            try:
+                await daemon.start()
+            except StartupError:
+                return 1
+            # What start-up allocated lives as long as the daemon: freeze it, so the
+            # collector's full passes skip it and stop showing up as millisecond stalls in
+            # the pose path.
+            gc.collect()
+            gc.freeze()
+            if for_s:
+                asyncio.get_running_loop().call_later(for_s, stop.set)
+            try:
+                await daemon.run(stop)
+            finally:
+                await daemon.shutdown()
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.remove_signal_handler(sig)
         if recorder is not None:
             recorder.close()
         notifier.close()

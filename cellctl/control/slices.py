@@ -5,11 +5,14 @@ parameters from the settings, where the nozzle is heading. Shared by the daemon
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from cellctl.config.schema import Settings
 from cellctl.control.flow import ControllerParams
 from cellctl.link.pose_buffer import PoseBuffer
+
+if TYPE_CHECKING:  # geometry imports this module
+    from cellctl.control.geometry import GeometryCorrection
 
 PARABOLIC_AREA = 2.0 / 3.0  # a parabolic section's area over width x height
 
@@ -40,6 +43,32 @@ def usable_for_control(record: dict) -> bool:
             and plausible and record["turn_deg"] < 10.0 and record["s_mm"] >= width
             and (to_end is None or to_end >= width)
             and (record.get("base_step_mm") or 0.0) <= 0.3)
+
+
+class ControlInput(NamedTuple):
+    """What a usable slice gives the flow controller (`FlowController.on_slice`)."""
+
+    laid_robot_t: float  # when its material was laid, robot clock (the caller maps it to PC)
+    speed_mm_s: float  # the tool's speed then
+    area_mm2: float  # `control_area`
+    slice_mm: float  # the slice's length along the bead
+
+
+def take_slice(record: dict, settings: Settings, geometry: GeometryCorrection | None
+               ) -> ControlInput | None:
+    """One slice record, as the daemon's feedback and the in-process closed loop both take it:
+    the geometry corrections learn from every straight one (on a turn the section is not the
+    bead's), and a slice the controller may use (`usable_for_control`) is returned as its
+    input; None otherwise."""
+    if record["type"] != "slice":
+        return None
+    if geometry is not None and record["turn_deg"] < 10.0:
+        geometry.on_slice(record)
+    if not usable_for_control(record):
+        return None
+    return ControlInput(record["laid_robot_t"], record["speed_laid_mm_s"],
+                        control_area(record, settings.control.own_area),
+                        settings.profiler.slice_mm)
 
 
 def control_area(record: dict, own_area: bool) -> float:

@@ -106,7 +106,7 @@ class SpeedPlan:
         if plan.v[i] >= STRAIGHT * plan.cruise_mm_s and speed_mm_s > 0:
             ratio = min(max(speed_mm_s / plan.v[i], RATIO_RANGE[0]), RATIO_RANGE[1])
             self._ratio[bead_id] = ratio
-        if i < plan.cruise_index:  # the start's ramp: the start gate's (control/loop.py)
+        if i < plan.cruise_index:  # the start's ramp: the start gate's (service/control_loop.py)
             return None
         ahead = float(np.interp(plan.t[i] + seconds * ratio, plan.t, plan.v))
         if abs(ahead - plan.v[i]) < CHANGE * plan.cruise_mm_s:

@@ -16,8 +16,8 @@ import numpy as np
 from cellctl.config import load_settings
 from cellctl.link.jobs import Job
 from cellctl.link.motion import plan_job
+from cellctl.physics.depth_render import d405_intrinsics
 from cellctl.sim.capture_sim import SimResult, SimTiming, simulate_capture
-from cellctl.sim.depth_render import d405_intrinsics
 
 SPEEDS = (5.0, 10.0, 25.0, 50.0, 100.0)
 FPS = (30.0, 90.0)

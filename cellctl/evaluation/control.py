@@ -19,8 +19,8 @@ import numpy as np
 from cellctl.config import load_settings
 from cellctl.link.jobs import Job
 from cellctl.link.motion import plan_job
+from cellctl.physics.process import ProcessSim, clog, drift
 from cellctl.sim.closed_loop import recovery_time, run_closed_loop, width_errors
-from cellctl.sim.process import ProcessSim, clog, drift
 
 SPEED, WIDTH, HEIGHT, FLOW = 20.0, 6.0, 2.0, 2.0
 GAIN = (2.0 / 3.0) * WIDTH * HEIGHT * SPEED / FLOW  # the job's nominal flow is right at t = 0

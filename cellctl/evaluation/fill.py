@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import FillParams, ProfilerParams, profile_slice
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 
 SCENARIOS = ("gap", "deep-groove", "overlap", "crowding", "ridge")
 

@@ -3,7 +3,7 @@
 A cell engineer calibrates the profiler by printing a few single beads on the bare plate,
 taking a frame of each from the print pose, and measuring each with calipers (issue 13, item
 3). In the simulated cell the same is done here: straight beads of the cell's material (the
-process simulator lays parabolic sections: cellctl.sim.process), painted on a flat plate,
+process simulator lays parabolic sections: cellctl.physics.process), painted on a flat plate,
 seen by the fake camera the configuration describes (`camera.fake.sensor`: the sensor model
 or the stereo pair, at the configured mount) with the tool at the job's layer height, and
 "measured" as calipers would: the width and crest height the bead was painted with, and its
@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from cellctl.capture.mount import CameraMount
 from cellctl.config.schema import CameraSection
+from cellctl.inputs import write_frame_npz
 from cellctl.link.motion import TOOL_DOWN
-from cellctl.sim.depth_render import write_frame_npz
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.process import AREA_FACTOR
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.process import AREA_FACTOR
 from devices.fake_camera import footprint_margin_mm
 from devices.fake_sensor import FrameSensor, fake_intrinsics, frame_sensor_for
+from devices.mount import CameraMount
 
 # the simulated cell's material and print height (cellctl.sim.scenarios.cell_job: 6 x 2 mm beads,
 # layers of 2 mm); reference beads span what the cell lays, and some more either way

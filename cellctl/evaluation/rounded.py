@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.physics.beads import Bead, Sampling, Surface, sample
 from cellctl.profiler import ProfilerParams, profile_slices, tile_slices
-from cellctl.sim.beads import Bead, Sampling, Surface, sample
 
 SHAPES = ("parabolic", "elliptical", "cosine")
 BEAD_MM = 25.0

@@ -1,9 +1,9 @@
-"""Depth frames of single straight beads through the stereo camera (cellctl.sim.stereo), with
+"""Depth frames of single straight beads through the stereo camera (cellctl.physics.stereo), with
 their truth: the reference beads a calibration is fitted on and the held-out beads it is
 judged on (benchmarks/stereo_camera.py; later `cellctl calibrate beads`).
 
 A case is one bead of a cross-section shape (parabolic, cosine, elliptical: the rounded
-shapes of cellctl.sim.beads), width and crest height, laid straight on a flat substrate;
+shapes of cellctl.physics.beads), width and crest height, laid straight on a flat substrate;
 the D405 looks straight down at it from `distance_mm` above the substrate, its optical axis
 through the bead (off by `offset_mm` across it); the baseline runs across the bead (the
 bead along world y, the camera's x along world x) or along it (the bead turned 90 degrees
@@ -22,13 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cellctl.inputs import write_frame_npz
+from cellctl.physics.depth_render import camera_looking_down, d405_intrinsics
+from cellctl.physics.heightmap import HeightMap, deposit_bead
+from cellctl.physics.stereo import StereoParams, StereoSensor
 from cellctl.profiler import ProfilerParams, SliceProfile
 from cellctl.profiler.frame import profile_frame
 from cellctl.profiler.learner import ShapeLearner
 from cellctl.profiler.slice import fixed_shape
-from cellctl.sim.depth_render import camera_looking_down, d405_intrinsics, write_frame_npz
-from cellctl.sim.heightmap import HeightMap, deposit_bead
-from cellctl.sim.stereo import StereoParams, StereoSensor
 
 SHAPES = ("parabolic", "cosine", "elliptical")
 BASELINES = ("across", "along")
@@ -104,7 +105,7 @@ def _sensor(block: int, width: int, height: int, subpixel: str) -> StereoSensor:
 def render_case(case: StereoBeadCase, image: tuple[int, int] = IMAGE, *,
                 subpixel: str = StereoParams.subpixel) -> StereoBeadFrame:
     """The stereo depth frame of `case` (deterministic in the case); `subpixel`: the
-    matcher's sub-pixel estimate (cellctl.sim.stereo)."""
+    matcher's sub-pixel estimate (cellctl.physics.stereo)."""
     width, height = image
     sensor = _sensor(case.block, width, height, subpixel)
     rng = np.random.default_rng(case.seed)

@@ -34,7 +34,6 @@ from cellctl.capture.service import CaptureService
 from cellctl.config.errors import ConfigError
 from cellctl.config.schema import Settings
 from cellctl.control.flow import ControllerParams, FlowController
-from cellctl.control.loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.control.slices import controller_params
 from cellctl.control.speed_plan import SpeedPlan
 from cellctl.faults import FaultLog, store_listener
@@ -45,6 +44,7 @@ from cellctl.link.motion import Trajectory, plan_job
 from cellctl.link.protocol import JobEnd, JobStart, Message
 from cellctl.link.server import RobotLink, pose_state, recent_latency
 from cellctl.log import get_logger
+from cellctl.service.control_loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.service.feedback import Feedback
 from cellctl.service.notify import SystemdNotifier
 from cellctl.store import RunStore
@@ -87,7 +87,8 @@ class CellDaemon:
                  robot_port: int | None = None,
                  control_socket: str | Path | None = None, keep_results: bool = False,
                  on_frame: Callable[[float, Frame], None] | None = None,
-                 plan: Trajectory | None = None, design: Trajectory | None = None) -> None:
+                 plan: Trajectory | None = None, design: Trajectory | None = None,
+                 record_to: str | Path | None = None, record_all_frames: bool = False) -> None:
         self.settings = settings
         # the job the robot runs, planned: the feedforward reads its speed ahead (None: the
         # file at control.plan_job, if any)
@@ -112,7 +113,9 @@ class CellDaemon:
             self.capture = CaptureService(settings, self.buffer, camera, self.faults,
                                           sink=self.feedback.on_record, store=store,
                                           keep_results=keep_results,
-                                          surfaces=self.feedback.geometry.surface)
+                                          surfaces=self.feedback.geometry.surface,
+                                          record_to=None if record_to is None else str(record_to),
+                                          record_all_frames=record_all_frames)
             self.capture.design = self.design
             if (self.capture.fusion is not None and settings.control.layer_to_layer
                     and settings.control.layer_from_map):

@@ -25,16 +25,11 @@ import numpy as np
 
 from cellctl.config.schema import Settings
 from cellctl.control.geometry import geometry_correction
-from cellctl.control.loop import ControlLoop
-from cellctl.control.slices import (
-    control_area,
-    nozzle_ahead,
-    target_section_mm2,
-    usable_for_control,
-)
+from cellctl.control.slices import nozzle_ahead, take_slice, target_section_mm2
 from cellctl.link.clock import ClockEstimator
 from cellctl.link.pose_buffer import PoseBuffer
 from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerStart, Message
+from cellctl.service.control_loop import ControlLoop
 from cellctl.store import RunStore
 
 LATENCY_WINDOW = 2048  # the last slices' latencies kept for the status and the summary
@@ -119,19 +114,16 @@ class Feedback:
         self.slices += 1
         self.last_slice = record
         loop = self.loop
-        record["flow_cmd"] = loop.controller.last_command if loop is not None else None
-        if record["turn_deg"] < 10.0:
-            self.geometry.on_slice(record)
+        record["flow_cmd"] = loop.controller.last_command if loop is not None else None  # recording.SINK_KEYS
+        use = take_slice(record, self.settings, self.geometry)
         if loop is None:
             return
         if record["ok"]:
             loop.seen()
-        if self.closed_loop and usable_for_control(record):
-            loop.slice(self.clock.to_pc(record["laid_robot_t"]), record["speed_laid_mm_s"],
-                       control_area(record, self.settings.control.own_area),
-                       self.settings.profiler.slice_mm)
-            arrival = record["t_arrival"]
-            self._waiting.append((record["bead_id"], record["index"], arrival))
+        if self.closed_loop and use is not None:
+            loop.slice(self.clock.to_pc(use.laid_robot_t), use.speed_mm_s, use.area_mm2,
+                       use.slice_mm)
+            self._waiting.append((record["bead_id"], record["index"], record["t_arrival"]))
 
     async def after_frame(self) -> asyncio.Task | None:
         """The capture path, after a frame's slices: a slice moved the estimate, so the

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellctl.capture.mount import CameraMount
 from cellctl.capture.scheduler import Capture, CaptureScheduler, FrameVerdict, Gap
 from cellctl.capture.track import BeadInfo
 from cellctl.config.schema import Settings
@@ -33,6 +32,7 @@ from cellctl.link.motion import Trajectory
 from cellctl.link.pose_buffer import PoseBuffer, PoseSample
 from cellctl.link.server import pose_state
 from devices.camera import CameraFrame, CameraInfo
+from devices.mount import CameraMount
 
 Render = Callable[[float, np.ndarray], np.ndarray]  # (true time, T_world_camera) -> uint16 depth
 

@@ -30,10 +30,10 @@ from cellctl.config.schema import Settings
 from cellctl.faults import FaultLog
 from cellctl.link.motion import Trajectory, plan_job
 from cellctl.log import get_logger
+from cellctl.physics.process import BeadRecord
 from cellctl.service.daemon import CellDaemon, planned_job
 from cellctl.sim.cell_process import CellOutcome, CellPeers
 from cellctl.sim.laid import store_laid
-from cellctl.sim.process import BeadRecord
 from cellctl.sim.scenarios import (
     cell_job,
     disturbances_for,
@@ -301,26 +301,21 @@ async def _run_cell(settings: Settings, scenario: str, plan: Trajectory, peers: 
 
 def _settled_rms(traj: Trajectory, beads: dict[int, BeadRecord],
                  edges: tuple[float, ...]) -> float:
-    """Width RMS error over the beads laid while a disturbance acted (all beads if none), half
-    a bead width in from each end, leaving out what was laid within RECOVERY_S after each of
-    its edges: what the flow loop holds once it has recovered. The layer above is left out:
-    its beads carry the layer-to-layer height correction over the disturbed spot, which the
-    process lays as extra width as well as height (docs/control.md)."""
+    """Width RMS error over `_scored`'s window of the beads laid while a disturbance acted (all
+    beads if none), leaving out what was laid within RECOVERY_S after each of its edges: what
+    the flow loop holds once it has recovered. The layer above is left out: its beads carry
+    the layer-to-layer height correction over the disturbed spot, which the process lays as
+    extra width as well as height (docs/control.md)."""
     errs = []
     span = (edges[0], edges[-1] + RECOVERY_S) if edges else None
-    for bead in traj.beads:
-        rec = beads.get(bead.id)
-        if rec is None or len(rec.s) < 2:
+    for bead, rec, s in _scored(traj, beads):
+        if span is not None and (rec.t[-1] < span[0] or rec.t[0] > span[1]):
             continue
-        a = rec.arrays()
-        n = min(len(a["s"]), len(a["t"]), len(a["width"]))
-        s, t, w = a["s"][:n], a["t"][:n], a["width"][:n]
-        if span is not None and (t[-1] < span[0] or t[0] > span[1]):
-            continue
-        keep = (s >= 0.5 * bead.width_mm) & (s <= s[-1] - 0.5 * bead.width_mm)
+        t = rec.time_at(s)
+        keep = np.ones(len(s), bool)
         for edge in edges:
             keep &= ~((t >= edge) & (t < edge + RECOVERY_S))
-        errs.append(w[keep] - bead.width_mm)
+        errs.append(rec.width_at(s[keep]) - bead.width_mm)
     e = np.concatenate(errs) if errs else np.array([])
     return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
 

@@ -32,7 +32,7 @@ from typing import Any
 from cellctl.config.schema import Settings
 from cellctl.link.motion import Trajectory
 from cellctl.log import configure_logging, get_logger
-from cellctl.sim.process import BeadRecord, ProcessSim
+from cellctl.physics.process import BeadRecord, ProcessSim
 from devices.frame_ring import FrameRing, RingCamera, RingWriter
 
 log = get_logger("cellctl.simulate")
@@ -273,8 +273,8 @@ async def _cell(ctl: Connection, frames: Connection, status: CellStatus, setting
 async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
                scenario: str, time_scale: float, ring: FrameRing) -> None:
     status.enter("importing the simulation")
+    from cellctl.physics.scene import TrajectoryScene
     from cellctl.sim.scenarios import scenario_process, scenario_trajectory
-    from cellctl.sim.scene import TrajectoryScene
     from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
     from devices.fake_egm import FakeEgmConfig
     from devices.fake_irc5 import FakeIRC5, FakeRobotConfig

@@ -19,31 +19,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellctl.capture.mount import CameraMount
 from cellctl.capture.pipeline import CapturePipeline
 from cellctl.capture.scheduler import FrameVerdict
-from cellctl.capture.track import BeadInfo  # noqa: F401  (re-exported for callers)
 from cellctl.config.schema import Settings
 from cellctl.control.flow import FlowController
 from cellctl.control.geometry import GeometryCorrection
-from cellctl.control.loop import PoseSpeed
-from cellctl.control.slices import (  # noqa: F401  (re-exported for callers)
-    control_area,
-    controller_params,
-    nozzle_ahead,
-    usable_for_control,
-)
+from cellctl.control.slices import controller_params, nozzle_ahead, take_slice
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import MotionEvent, Trajectory
 from cellctl.link.pose_buffer import PoseSample
 from cellctl.link.protocol import Message, split_robot_time
 from cellctl.link.server import pose_state
+from cellctl.physics.process import AREA_FACTOR, ProcessSim
+from cellctl.physics.scene import TrajectoryScene
+from cellctl.service.control_loop import PoseSpeed
 from cellctl.sim.capture_sim import camera_info_for
-from cellctl.sim.process import AREA_FACTOR, ProcessSim
-from cellctl.sim.scene import TrajectoryScene
 from devices.camera import CameraFrame
 from devices.fake_camera import footprint_margin_mm
 from devices.fake_sensor import fake_intrinsics, frame_sensor_for
+from devices.mount import CameraMount
 
 LATENCY_S = 0.0005
 FRAME_DELAY_S = 0.008
@@ -92,15 +86,12 @@ def run_closed_loop(traj: Trajectory, settings: Settings, process: ProcessSim, *
     controller = FlowController(controller_params(settings))
     result.controller = controller
 
-    def sink(record: dict) -> None:
+    def sink(record: dict) -> None:  # the daemon's Feedback.on_record, without its loop
         (result.slices if record["type"] == "slice" else result.gaps).append(record)
-        if geometry is not None and record["type"] == "slice" and record["turn_deg"] < 10.0:
-            geometry.on_slice(record)
-        if feedback and usable_for_control(record):
-            laid = clock.to_pc(record["laid_robot_t"])
-            controller.on_slice(laid, record["speed_laid_mm_s"],
-                                control_area(record, settings.control.own_area), now,
-                                settings.profiler.slice_mm)
+        use = take_slice(record, settings, geometry)
+        if feedback and use is not None:
+            controller.on_slice(clock.to_pc(use.laid_robot_t), use.speed_mm_s, use.area_mm2,
+                                now, use.slice_mm)
 
     pipeline = CapturePipeline(settings, buffer, info, sink,
                                surfaces=geometry.surface if geometry is not None else None)

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from cellctl.link.jobs import Bead
-from cellctl.sim.process import BeadRecord
+from cellctl.physics.process import BeadRecord
 from cellctl.store import write_laid
 
 STEP_MM = 0.5

@@ -10,7 +10,7 @@ from pathlib import Path
 from cellctl.config.schema import Settings
 from cellctl.link.jobs import Job, load_job
 from cellctl.link.motion import Trajectory, plan_job
-from cellctl.sim.process import ProcessSim, clog, drift
+from cellctl.physics.process import ProcessSim, clog, drift
 
 SCENARIOS: dict[str, str] = {
     "nominal": "the job as planned",

@@ -26,7 +26,7 @@ import numpy as np
 
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import Trajectory
-from cellctl.sim.beads import unit_section
+from cellctl.physics.beads import unit_section
 
 AREA_FACTOR = {"parabolic": 2.0 / 3.0, "cosine": 2.0 / math.pi, "elliptical": math.pi / 4.0}
 
@@ -80,6 +80,10 @@ class BeadRecord:
 
     def height_at(self, s: np.ndarray) -> np.ndarray:
         return self._at(s, self.height)
+
+    def time_at(self, s: np.ndarray) -> np.ndarray:
+        """When the nozzle laid arc length s (the process's clock)."""
+        return self._at(s, self.t)
 
     def _at(self, s: np.ndarray, values: list[float]) -> np.ndarray:
         """Interpolated along s. The fake camera's thread reads while the simulation appends,

@@ -19,8 +19,8 @@ import numpy as np
 
 from cellctl.link.jobs import Bead
 from cellctl.link.motion import Trajectory, path_length, points_along
-from cellctl.sim.beads import unit_section
-from cellctl.sim.heightmap import HeightMap, Profile, deposit_bead
+from cellctl.physics.beads import unit_section
+from cellctl.physics.heightmap import HeightMap, Profile, deposit_bead
 
 BeadSize = Callable[[Bead], tuple[Profile, Profile]]  # bead -> (width, height) along s
 PIECE_MM = 1.0  # a bead is painted in pieces this long, each on the surface below it

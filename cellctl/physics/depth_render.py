@@ -14,15 +14,13 @@ modelled: the result is the first hit only while slope x off-nadir tangent < 1 a
 ray (the same condition), true for beads near the image centre.
 
 Units: world in metres (z up, z = 0 the substrate), the surface callable in millimetres
-(as cellctl.sim.beads.Surface.z).
+(as cellctl.physics.beads.Surface.z).
 """
 
 from __future__ import annotations
 
 import math
-import zipfile
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -148,44 +146,3 @@ def render_depth(
     units = np.where(valid, np.rint(depth / depth_scale), 0.0)
     units[units > np.iinfo(np.uint16).max] = 0  # out of the sensor's range: invalid
     return units.astype(np.uint16)
-
-
-def write_frame_npz(
-    path: str | Path,
-    depth: np.ndarray,
-    K: np.ndarray,
-    T_world_camera: np.ndarray,
-    *,
-    depth_scale: float | None = None,
-    travel_dir: np.ndarray | None = None,
-    roi: np.ndarray | None = None,
-    timestamp: float | None = None,
-    extra: dict[str, float] | None = None,
-    compresslevel: int = 6,
-) -> Path:
-    """Write one depth frame in the .npz format cellctl.inputs.load_frame reads, to exactly
-    `path` (no suffix is added). `extra` scalars are stored beside (a recording keeps the
-    frame counter and arrival time there). `compresslevel` 1 is what a recorder keeping up
-    with a camera uses: 8 ms for a 848x480 frame here, against 60 ms at numpy's default 6, for
-    a file a third larger."""
-    depth = np.asarray(depth)
-    if np.issubdtype(depth.dtype, np.integer) and depth_scale is None:
-        raise ValueError("integer depth needs depth_scale (metres per unit)")
-    fields: dict[str, np.ndarray] = {
-        "depth": depth,
-        "K": np.asarray(K, dtype=np.float64),
-        "T_world_camera": np.asarray(T_world_camera, dtype=np.float64),
-    }
-    optional = {"depth_scale": depth_scale, "travel_dir": travel_dir, "roi": roi,
-                "timestamp": timestamp, **(extra or {})}
-    for name, value in optional.items():
-        if value is not None:
-            fields[name] = np.asarray(value, dtype=np.float64)
-    path = Path(path)
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
-                         compresslevel=compresslevel) as archive:
-        for name, array in fields.items():
-            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.ascontiguousarray(array),
-                                          allow_pickle=False)
-    return path

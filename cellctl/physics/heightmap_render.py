@@ -47,7 +47,7 @@ import math
 import cv2
 import numpy as np
 
-from cellctl.sim.heightmap import HeightMap
+from cellctl.physics.heightmap import HeightMap
 
 _COARSE_TOL_MM = 4e-3  # stage 2 stops here: just above OpenCV's 1/32-cell staircase
 _EXACT_STEPS = 12  # stage 3 budget (it needs 1-3 after stage 2)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cellctl.sim.heightmap import HeightMap
+from cellctl.physics.heightmap import HeightMap
 
 AMBIENT = 0.25  # share of the light that does not depend on the normal (inter-reflections)
 EXPOSURE = 1.0  # a flat surface of mean albedo reads ~128 grey: little saturates

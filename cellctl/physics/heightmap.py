@@ -1,7 +1,7 @@
 """The printed scene as a height raster, and beads painted onto it increment by increment.
 
 A fake camera needs the scene in a form it can ray-cast in milliseconds; a float32 raster of
-absolute heights (mm, z up) is that form (cellctl.sim.heightmap_render casts it). Beads are
+absolute heights (mm, z up) is that form (cellctl.physics.heightmap_render casts it). Beads are
 painted as swept cross-sections: every cell within half a width of the bead's centre-line
 polyline takes max(existing, base + height * unit_section(d / half-width)), d the distance to
 the closest point of the polyline part, so corners and curves come out as a swept section
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellctl.sim.beads import unit_section
+from cellctl.physics.beads import unit_section
 
 SurfaceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Profile = float | Callable[[np.ndarray], np.ndarray]  # constant, or a function of arc length
@@ -69,7 +69,7 @@ class HeightMap:
     @classmethod
     def from_surface(cls, fn: SurfaceFn, x_range_mm: tuple[float, float],
                      y_range_mm: tuple[float, float], resolution_mm: float) -> HeightMap:
-        """Rasterise z = fn(x, y) (mm), e.g. cellctl.sim.beads.Surface.z, at the cell centres."""
+        """Rasterise z = fn(x, y) (mm), e.g. cellctl.physics.beads.Surface.z, at the cell centres."""
         hm = cls.empty(x_range_mm, y_range_mm, resolution_mm)
         ny, nx = hm.heights_mm.shape
         x = hm.origin_mm[0] + resolution_mm * np.arange(nx)

@@ -48,9 +48,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cellctl.sim.heightmap import HeightMap
-from cellctl.sim.heightmap_render import HeightMapRenderer
-from cellctl.sim.ir_image import IrRenderer, world_texture
+from cellctl.physics.heightmap import HeightMap
+from cellctl.physics.heightmap_render import HeightMapRenderer
+from cellctl.physics.ir_image import IrRenderer, world_texture
 
 BLOCKS = (5, 7)
 SUBPIXEL = ("refined", "sgbm")
