@@ -20,6 +20,7 @@ import fill_control  # noqa: E402
 import fill_pairs  # noqa: E402
 import flow_control  # noqa: E402
 import layer_height  # noqa: E402
+import mqtt_delivery  # noqa: E402
 import profiler_speed  # noqa: E402
 import robot_link  # noqa: E402
 import rounded_beads  # noqa: E402
@@ -35,9 +36,10 @@ def main() -> int:
     for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
                    robot_link, egm_link, capture_positions, fake_camera_render, stereo_camera,
                    stereo_calibration, actuator_write, flow_control, layer_height, fill_control,
-                   daemon_latency, simulated_cell, sim_cell_calibrated, asbuilt_map):
+                   daemon_latency, simulated_cell, sim_cell_calibrated, asbuilt_map, mqtt_delivery):
         start = time.perf_counter()
-        takes_argv = module in (daemon_latency, sim_cell_calibrated, egm_link, asbuilt_map)
+        takes_argv = module in (daemon_latency, sim_cell_calibrated, egm_link, asbuilt_map,
+                                 mqtt_delivery)
         status |= module.main([]) if takes_argv else module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")
     return status

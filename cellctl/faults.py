@@ -184,6 +184,26 @@ CATALOGUE: dict[str, FaultSpec] = {
         "Check the reason in the detail: no_frame (camera fps, USB load, capture.behind_max_mm), "
         "out_of_view (camera.mount, the window), no_pose (the robot link), bead_end (the tool "
         "left before the bead's end was seen: capture.end_clearance_mm)."),
+    "MQTT_SETUP": FaultSpec(
+        "critical", "The MQTT settings cannot be used; the daemon stops.",
+        "mqtt.enabled is on, but a file the settings name (mqtt.password_file, tls_ca, "
+        "tls_cert, tls_key) is missing or cannot be read.",
+        "Fix the path named in the detail (the daemon's user must read it), or set "
+        "mqtt.enabled: false."),
+    "MQTT_DOWN": FaultSpec(
+        "warning", "The MQTT broker cannot be reached; messages are kept and sent when it "
+        "answers again.",
+        "mqtt.enabled is on but the connection to mqtt.host:mqtt.port failed or was lost "
+        "(the broker stopped, the network, wrong credentials or TLS settings).",
+        "Check the broker and the detail; the cell goes on printing and measuring, and the "
+        "publisher reconnects by itself (up to mqtt.buffer messages are kept meanwhile)."),
+    "MQTT_DROPPED": FaultSpec(
+        "warning", "MQTT messages were dropped: the broker was away longer than the buffer "
+        "holds.",
+        "More than mqtt.buffer messages waited for the broker; the oldest went first. The run "
+        "database still holds every slice.",
+        "Bring the broker back; `cellctl export` gives what a dashboard missed. Raise "
+        "mqtt.buffer for longer outages."),
 }
 
 

@@ -179,3 +179,20 @@ asbuilt:
   design_job: null        # the part as designed (default: control.plan_job)
   worker: true            # fuse in a worker process; false: in the loop, after the control step
   worker_cpus: null       # the worker's CPUs (null: the daemon's); give it a core of its own
+
+mqtt:
+  # The cell's state, slices, faults and layer summaries to an MQTT broker (docs/plant.md).
+  enabled: false          # true: publish to host:port; it never holds up capture or control
+  host: localhost
+  port: 1883              # 8883 with TLS
+  prefix: null            # topics under this (null: cellctl/<cell.name>)
+  client_id: null         # null: cellctl-<cell.name>
+  username: null          # with password_file: the broker's user ...
+  password_file: null     # ... and a file holding its password (not in this file)
+  tls_ca: null            # a CA file: TLS on, the broker's certificate checked against it
+  tls_cert: null          # with tls_key: a client certificate the broker may know the cell by
+  tls_key: null
+  keepalive_s: 30
+  buffer: 20000           # messages kept while the broker is away; then the oldest go (MQTT_DROPPED)
+  state_every_s: 1.0      # the retained state: on every job event and at least this often
+  reconnect_s: 1.0        # between reconnection attempts

@@ -3,6 +3,9 @@
 # Needed: open3d's wheel links libusb-1.0 (for its RealSense support) and libgomp.
 # Wanted: stress-ng, the tests' CPU hog (tests/cpu_hog.py) and scripts/stress-ci.sh's; where
 # it cannot be installed the tests hog the CPU with Python processes instead, so set-up goes on.
+# mosquitto, the real MQTT broker the plant tests publish to (tests/mosquitto.py; they are
+# skipped where it cannot be had). Only its binary is used: the package's own service is not
+# needed, and the tests start their broker on a port of their own.
 # Idempotent: does nothing when everything is already there.
 set -euo pipefail
 
@@ -12,6 +15,7 @@ have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
 have_lib 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
 have_lib 'libgomp.so.1' || need+=(libgomp1)
 command -v stress-ng >/dev/null 2>&1 || want+=(stress-ng)
+command -v mosquitto >/dev/null 2>&1 || [[ -x /usr/sbin/mosquitto ]] || want+=(mosquitto)
 
 if ((${#need[@]} + ${#want[@]} == 0)); then
   exit 0
@@ -23,7 +27,8 @@ cannot() {
     echo "system-deps: $1 ${need[*]}; run: apt-get install -y ${need[*]} ${want[*]}" >&2
     exit 1
   fi
-  echo "system-deps: $1 ${want[*]} (optional: the tests use a Python CPU hog instead)" >&2
+  echo "system-deps: $1 ${want[*]} (optional: the tests use a Python CPU hog instead of" \
+    "stress-ng, and skip the MQTT tests without mosquitto)" >&2
   exit 0
 }
 

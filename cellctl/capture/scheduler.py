@@ -171,6 +171,10 @@ class CaptureScheduler:
             self._close(bead)
         self._open = []
 
+    def open_layers(self) -> set[int]:
+        """The layers of the beads still open (being laid, or ended but collecting marks)."""
+        return {b.track.info.layer for b in self._open}
+
     def track_of(self, bead_id: int) -> BeadTrack | None:
         """The track of a bead still open (being laid, or ended but collecting)."""
         return next((b.track for b in self._open if b.track.info.bead_id == bead_id), None)

@@ -437,6 +437,42 @@ class AsbuiltSection(_Section):
                                           "the daemon's); give it a core of its own")
 
 
+class MqttSection(_Section):
+    """`mqtt`: the cell's state, slices, faults and layer summaries published to a broker
+    (docs/plant.md). Off by default; it never holds up the capture path or the control."""
+
+    enabled: bool = Field(False, description="publish to the broker at host:port")
+    host: str = Field("localhost", min_length=1, description="the broker's host name or address")
+    port: int = Field(1883, ge=1, le=65535, description="the broker's port (8883 with TLS)")
+    prefix: str | None = Field(None, min_length=1, description="the topics' prefix (default "
+                               "cellctl/<cell.name>); no wildcards (+, #)")
+    client_id: str | None = Field(None, min_length=1, max_length=64, description="the MQTT "
+                                  "client id (default cellctl-<cell.name>)")
+    username: str | None = Field(None, min_length=1, description="broker user (with password)")
+    password_file: str | None = Field(None, min_length=1, description="a file holding the "
+                                      "password (kept out of the configuration)")
+    tls_ca: str | None = Field(None, min_length=1, description="CA certificate file: TLS on; "
+                               "the broker's certificate is checked against it")
+    tls_cert: str | None = Field(None, min_length=1, description="client certificate file "
+                                 "(with tls_key): the broker may authenticate the cell by it")
+    tls_key: str | None = Field(None, min_length=1, description="the client certificate's key")
+    keepalive_s: int = Field(30, ge=5, le=3600, description="MQTT keep-alive interval")
+    buffer: int = Field(20000, ge=10, le=10_000_000, description="messages kept while the "
+                        "broker is away; beyond it the oldest are dropped (MQTT_DROPPED)")
+    state_every_s: float = Field(1.0, ge=0.1, le=3600.0, description="the retained state is "
+                                 "published on every job event and at least this often")
+    reconnect_s: float = Field(1.0, ge=0.05, le=60.0, description="wait between reconnection "
+                               "attempts")
+
+    @field_validator("prefix")
+    @classmethod
+    def _no_wildcards(cls, v: str | None) -> str | None:
+        if v is not None and (set(v) & {"+", "#"} or v.startswith("/") or v.endswith("/")):
+            raise ValueError(f"prefix {v!r}: no + or # and no leading or trailing /; e.g. "
+                             f"plant/hall2/cellctl")
+        return v
+
+
 class Settings(_Section):
     cell: CellSection = CellSection()
     logging: LoggingSection = LoggingSection()
@@ -449,6 +485,7 @@ class Settings(_Section):
     control: ControlSection = ControlSection()
     service: ServiceSection = ServiceSection()
     asbuilt: AsbuiltSection = AsbuiltSection()
+    mqtt: MqttSection = MqttSection()
 
     @model_validator(mode="after")
     def _actuator_bounds(self) -> Settings:
@@ -474,6 +511,19 @@ class Settings(_Section):
                     raise KeyedError(("actuator", name), (
                         f"{name} = {value:g} {a.unit} is {counts:g} counts, outside the "
                         f"register's {lo}..{hi}: check counts_per_unit and offset_counts"))
+        return self
+
+    @model_validator(mode="after")
+    def _mqtt_pairs(self) -> Settings:
+        """Credentials and a client certificate come in pairs; a certificate needs TLS."""
+        m = self.mqtt
+        if (m.username is None) != (m.password_file is None):
+            raise KeyedError(("mqtt", "password_file"), "username and password_file go "
+                             "together; give both, or neither for a broker without passwords")
+        if (m.tls_cert is None) != (m.tls_key is None):
+            raise KeyedError(("mqtt", "tls_key"), "tls_cert and tls_key go together")
+        if m.tls_cert is not None and m.tls_ca is None:
+            raise KeyedError(("mqtt", "tls_ca"), "a client certificate needs TLS: give tls_ca")
         return self
 
     @model_validator(mode="after")

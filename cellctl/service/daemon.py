@@ -41,9 +41,10 @@ from cellctl.link.codec import Frame
 from cellctl.link.egm import EgmReceiver
 from cellctl.link.jobs import JobError, load_job
 from cellctl.link.motion import Trajectory, plan_job
-from cellctl.link.protocol import JobEnd, JobStart, Message
+from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerStart, Message
 from cellctl.link.server import RobotLink, pose_state, recent_latency
 from cellctl.log import get_logger
+from cellctl.plant.mqtt import MqttPublisher, MqttSetupError
 from cellctl.service.control_loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.service.feedback import Feedback
 from cellctl.service.notify import SystemdNotifier
@@ -142,6 +143,17 @@ class CellDaemon:
         self._shut = False
         if store is not None:
             self.faults.subscribe(store_listener(store))
+        # where the job is, as the robot said (status, the plant's outputs)
+        self.job: dict[str, Any] = {"name": None, "active": False, "layer": None,
+                                    "bead_id": None, "laying": False}
+        self.mqtt: MqttPublisher | None = None
+        self._layers_done: list[int] = []  # ended layers whose summary is not out yet
+        if settings.mqtt.enabled:  # the plant's dashboards (plant/mqtt.py)
+            self.mqtt = MqttPublisher(settings.mqtt, settings.cell.name, self.faults,
+                                      state=self.status)
+            self.faults.subscribe(self.mqtt.put_fault)
+            if store is not None:
+                store.on_commit = self.mqtt.put_slices
 
     def _next_layer_from_map(self, fusion: LiveFusion) -> None:
         """Each layer's factors from the map of the one below (asbuilt/next_layer.py), into
@@ -231,13 +243,48 @@ class CellDaemon:
         if self.capture is not None:
             self.capture.on_robot_event(msg)
         self.feedback.on_event(msg)
+        self._follow_job(msg)
+
+    def _follow_job(self, msg: Message) -> None:
+        """The job's place for status and the plant; a layer's summary when it is done."""
+        job, done = self.job, None
+        if isinstance(msg, JobStart):
+            job.update(name=msg.name, active=True, layer=None, bead_id=None, laying=False)
+        elif isinstance(msg, LayerStart):
+            done, job["layer"] = job["layer"], msg.layer
+        elif isinstance(msg, BeadStart):
+            job.update(layer=msg.layer, bead_id=msg.bead_id, laying=True)
+        elif isinstance(msg, BeadEnd):
+            job["laying"] = False
+        elif isinstance(msg, JobEnd):
+            done = job["layer"]
+            job.update(active=False, laying=False)
+        else:
+            return
+        if self.mqtt is not None:
+            if done is not None:
+                self._layers_done.append(done)
+            self.mqtt.state_changed()
+
+    def _publish_done_layers(self, *, all_: bool = False) -> None:
+        """Each ended layer's summary, once the capture has closed its last bead (its last
+        marks are measured after the robot has moved on): from the control's tick, and at
+        shutdown (`all_`) after the capture's last commit."""
+        if self.mqtt is None or self.store is None or not self._layers_done:
+            return
+        p = self.capture.pipeline if self.capture is not None else None
+        still = set() if all_ or p is None else p.scheduler.open_layers()
+        for layer in [n for n in self._layers_done if n not in still]:
+            self._layers_done.remove(layer)
+            self.mqtt.put_layer(self.store.layer_summary(layer))
 
     def _flush_faults(self, now: float) -> None:
         """Once a second: the counts of faults folded as repeats reach the journal and the
-        store when their window ends, not only at shutdown."""
+        store when their window ends, not only at shutdown; the ended layers' summaries."""
         if now - self._last_flush >= 1.0:
             self._last_flush = now
             self.faults.flush(due_only=True)
+            self._publish_done_layers()
 
     def _feed_watchdog(self, now: float) -> None:
         if self.notifier is not None:
@@ -274,6 +321,12 @@ class CellDaemon:
                 raise StartupError("LINK_LISTEN_FAILED", f"EGM {e.listen_host}:{e.port}",
                                    f"cannot listen for UDP ({exc}); is another program "
                                    f"bound there? set robot.egm.port") from None
+        if self.mqtt is not None:
+            try:
+                await self.mqtt.start()  # it connects by itself: the broker may come later
+                self._started.append("mqtt")
+            except MqttSetupError as exc:
+                raise StartupError("MQTT_SETUP", "MQTT publisher", str(exc)) from None
         if self.actuator is not None and self.control is not None:
             a = self.actuator
             try:
@@ -358,6 +411,9 @@ class CellDaemon:
             await self._socket.close()
         if self.capture is not None:
             await self.capture.close()
+        if self.mqtt is not None and "mqtt" in self._started:
+            self._publish_done_layers(all_=True)
+            await self.mqtt.close()  # after the capture's last commit: every slice goes out
         if self.egm is not None and "egm" in self._started:
             await self.egm.close()
         if "link" in self._started:
@@ -390,6 +446,7 @@ class CellDaemon:
                      "age_s": None if m.last_frame_pc is None else round(now - m.last_frame_pc, 4),
                      **recent_latency(m.latency_ms)},
             "pose_source": "egm" if self.egm is not None and self.egm.live() else "socket",
+            "job": dict(self.job),
         }
         if self.egm is not None:
             e = self.egm.metrics.snapshot(now)
@@ -428,6 +485,8 @@ class CellDaemon:
                            "gain": round(c.controller.gain, 4),
                            "area_scale": round(c.controller.area_scale, 4),
                            **c.counters.__dict__}
+        if self.mqtt is not None:
+            out["mqtt"] = self.mqtt.snapshot()
         out["faults"] = self.faults.counts_snapshot()
         return out
 

@@ -22,7 +22,7 @@ import math
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -209,6 +209,9 @@ class RunStore:
         self.job_id: int | None = None  # the job in progress (JOB_START .. JOB_END)
         self.flow_cmd: float | None = None  # the setpoint in force, stored with each slice
         self._pending: list[dict[str, Any]] = []  # slices added with defer=True, not committed
+        # called with each batch of slice rows once committed (the plant's MQTT publisher):
+        # what leaves the cell is what the store holds
+        self.on_commit: Callable[[list[dict[str, Any]]], None] | None = None
 
     def add_slice(self, record: dict[str, Any], *, defer: bool = False) -> None:
         """Commit a slice; with `defer`, only queue it for `commit_pending`. The daemon
@@ -236,7 +239,39 @@ class RunStore:
                                 f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})",
                                 self._pending)
         self.slices += len(self._pending)
-        self._pending.clear()
+        rows, self._pending = self._pending, []
+        if self.on_commit is not None:
+            self.on_commit(rows)
+
+    def layer_summary(self, layer: int) -> dict[str, Any]:
+        """One layer of this run as the store holds it (its queued slices committed first):
+        slices measured and usable, the usable ones' width and height against their beads'
+        targets (mean and RMS error), their fill states, the gap marks."""
+        self.commit_pending()
+        with self._lock:
+            rows = self.db.execute(
+                "SELECT s.ok, s.width_mm, s.height_mm, s.fill, b.target_width_mm, "
+                "b.target_height_mm FROM slices s LEFT JOIN beads b ON b.run_id = s.run_id "
+                "AND b.bead_id = s.bead_id WHERE s.run_id = ? AND s.layer = ?",
+                (self.run_id, layer)).fetchall()
+            gap_marks = self.db.execute(
+                "SELECT COALESCE(SUM(last_idx - first_idx + 1), 0) FROM gaps WHERE run_id = ? "
+                "AND layer = ?", (self.run_id, layer)).fetchone()[0]
+        ok = [r for r in rows if r["ok"] and r["width_mm"] is not None]
+
+        def error(col: str, target: str) -> dict[str, float | None]:
+            e = [r[col] - r[target] for r in ok if r[col] is not None and r[target]]
+            if not e:
+                return {"mean_mm": None, "rms_mm": None}
+            return {"mean_mm": round(sum(e) / len(e), 4),
+                    "rms_mm": round(math.sqrt(sum(x * x for x in e) / len(e)), 4)}
+
+        fills: dict[str, int] = {}
+        for r in ok:
+            fills[r["fill"] or "unknown"] = fills.get(r["fill"] or "unknown", 0) + 1
+        return {"run_id": self.run_id, "layer": layer, "slices": len(rows), "ok": len(ok),
+                "gap_marks": int(gap_marks), "width_error": error("width_mm", "target_width_mm"),
+                "height_error": error("height_mm", "target_height_mm"), "fill": fills}
 
     def add_gap(self, record: dict[str, Any]) -> None:
         with self._lock, transaction(self.db):
