@@ -23,13 +23,14 @@ from cellctl.commands import (
     runs,
     simulate,
     status,
+    sync,
     valve,
 )
 from cellctl.config import ConfigError, load_settings
 from cellctl.log import configure_logging
 
-COMMANDS = (run, simulate, record, replay, runs, report, asbuilt, faults, status, profile,
-            check_config, calibrate, fake, demo, valve)
+COMMANDS = (run, simulate, record, replay, runs, report, asbuilt, faults, status, sync,
+            profile, check_config, calibrate, fake, demo, valve)
 
 
 def common_options() -> argparse.ArgumentParser:

@@ -196,3 +196,8 @@ mqtt:
   buffer: 20000           # messages kept while the broker is away; then the oldest go (MQTT_DROPPED)
   state_every_s: 1.0      # the retained state: on every job event and at least this often
   reconnect_s: 1.0        # between reconnection attempts
+
+fleet:
+  # `cellctl sync`: this cell's runs pushed to the fleet's PostgreSQL (docs/plant.md).
+  postgres: null          # e.g. postgresql://cellctl@fleet-db/fleet (the password in ~/.pgpass)
+  every_s: 5.0            # `cellctl sync --follow`: between syncs

@@ -6,6 +6,8 @@
 # mosquitto, the real MQTT broker the plant tests publish to (tests/mosquitto.py; they are
 # skipped where it cannot be had). Only its binary is used: the package's own service is not
 # needed, and the tests start their broker on a port of their own.
+# postgresql, the real database `cellctl sync` is tested against (tests/postgres.py: a
+# throwaway cluster by initdb in a temporary directory; skipped where it cannot be had).
 # Idempotent: does nothing when everything is already there.
 set -euo pipefail
 
@@ -16,6 +18,8 @@ have_lib 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
 have_lib 'libgomp.so.1' || need+=(libgomp1)
 command -v stress-ng >/dev/null 2>&1 || want+=(stress-ng)
 command -v mosquitto >/dev/null 2>&1 || [[ -x /usr/sbin/mosquitto ]] || want+=(mosquitto)
+compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null || command -v initdb >/dev/null 2>&1 \
+  || want+=(postgresql)
 
 if ((${#need[@]} + ${#want[@]} == 0)); then
   exit 0
@@ -28,7 +32,7 @@ cannot() {
     exit 1
   fi
   echo "system-deps: $1 ${want[*]} (optional: the tests use a Python CPU hog instead of" \
-    "stress-ng, and skip the MQTT tests without mosquitto)" >&2
+    "stress-ng, and skip the MQTT and PostgreSQL tests without mosquitto and postgresql)" >&2
   exit 0
 }
 

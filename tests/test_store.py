@@ -228,3 +228,31 @@ def test_a_batch_of_slices_lands_whole_or_not_at_all(tmp_path) -> None:
     store.commit_pending()  # the store is still usable
     store.finish()
     assert [r["idx"] for r in slice_rows(tmp_path / "runs.sqlite", store.run_id)] == [0]
+
+
+@pytest.mark.timeout(30)
+def test_what_is_told_of_a_commit_may_raise_a_fault_the_store_itself_records(tmp_path) -> None:
+    """`on_commit` (the MQTT publisher) runs outside the store's lock: a fault it raises
+    (MQTT_DROPPED) is written to the same store by its listener. Under the lock this hung."""
+    from cellctl.faults import FaultLog, store_listener
+
+    store = RunStore(tmp_path / "cell.sqlite", cell="t", settings={})
+    faults = FaultLog()
+    faults.subscribe(store_listener(store))
+    told: list[int] = []
+
+    def on_commit(rows: list[dict]) -> None:
+        told.extend(r["idx"] for r in rows)
+        faults.raise_fault("MQTT_DROPPED", "a test", "the oldest queued message was dropped")
+
+    store.on_commit = on_commit
+    store.add_slice(record(0))
+    store.add_slice(record(1), defer=True)
+    store.add_slice(record(2), defer=True)
+    store.commit_pending()
+    store.add_slice(record(3), defer=True)
+    store.finish()
+    assert told == [0, 1, 2, 3]
+    con = sqlite3.connect(tmp_path / "cell.sqlite")
+    assert con.execute("SELECT COUNT(*) FROM faults WHERE code = 'MQTT_DROPPED'").fetchone()[0] >= 1
+    con.close()

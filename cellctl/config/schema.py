@@ -473,6 +473,17 @@ class MqttSection(_Section):
         return v
 
 
+class FleetSection(_Section):
+    """`fleet`: the fleet's PostgreSQL that `cellctl sync` pushes this cell's runs to
+    (docs/plant.md)."""
+
+    postgres: str | None = Field(None, min_length=1, description="libpq connection string "
+                                 "or URI, e.g. postgresql://cellctl@fleet-db/fleet (the "
+                                 "password in ~/.pgpass or PGPASSFILE, not here)")
+    every_s: float = Field(5.0, ge=0.5, le=3600.0, description="`cellctl sync --follow`: "
+                           "between syncs")
+
+
 class Settings(_Section):
     cell: CellSection = CellSection()
     logging: LoggingSection = LoggingSection()
@@ -486,6 +497,7 @@ class Settings(_Section):
     service: ServiceSection = ServiceSection()
     asbuilt: AsbuiltSection = AsbuiltSection()
     mqtt: MqttSection = MqttSection()
+    fleet: FleetSection = FleetSection()
 
     @model_validator(mode="after")
     def _actuator_bounds(self) -> Settings:

@@ -223,24 +223,31 @@ class RunStore:
                    flow_cmd=record.get("flow_cmd", self.flow_cmd))
         with self._lock:
             self._pending.append(row)
-            if not defer:
-                self._commit_pending_locked()
+            rows = [] if defer else self._commit_pending_locked()
+        self._committed(rows)
 
     def commit_pending(self) -> None:
         """Commit the slices queued by `add_slice(..., defer=True)`."""
         with self._lock:
-            self._commit_pending_locked()
+            rows = self._commit_pending_locked()
+        self._committed(rows)
 
-    def _commit_pending_locked(self) -> None:
+    def _commit_pending_locked(self) -> list[dict[str, Any]]:
+        """The queued slices committed; the rows, for `_committed` once the lock is let go."""
         if not self._pending:
-            return
+            return []
         with transaction(self.db):
             self.db.executemany(f"INSERT OR REPLACE INTO slices ({', '.join(SLICE_COLUMNS)}) "
                                 f"VALUES ({', '.join(':' + c for c in SLICE_COLUMNS)})",
                                 self._pending)
         self.slices += len(self._pending)
         rows, self._pending = self._pending, []
-        if self.on_commit is not None:
+        return rows
+
+    def _committed(self, rows: list[dict[str, Any]]) -> None:
+        """`on_commit`, outside the lock: what it calls may raise a fault, which the store's
+        fault listener writes here."""
+        if rows and self.on_commit is not None:
             self.on_commit(rows)
 
     def layer_summary(self, layer: int) -> dict[str, Any]:
@@ -345,10 +352,11 @@ class RunStore:
         """The latency from the slice's frame to the actuator write it caused, known only
         after the write (the slice itself was committed before, or is now)."""
         with self._lock:
-            self._commit_pending_locked()
+            rows = self._commit_pending_locked()
             with transaction(self.db):
                 self.db.execute("UPDATE slices SET actuator_latency_ms = ? WHERE run_id = ? AND "
                                 "bead_id = ? AND idx = ?", (latency_ms, self.run_id, bead_id, idx))
+        self._committed(rows)
 
     def add_layer_map(self, layer: int, grid: Any) -> None:
         """Layer `layer`'s as-built map (an asbuilt.grid.LayerGrid), replacing one stored."""
@@ -363,10 +371,11 @@ class RunStore:
 
     def finish(self, state: str = "finished") -> None:
         with self._lock:
-            self._commit_pending_locked()
+            rows = self._commit_pending_locked()
             with transaction(self.db):
                 self.db.execute("UPDATE runs SET state = ?, ended = ? WHERE id = ?",
                                 (state, time.time(), self.run_id))
+        self._committed(rows)
         self.db.close()
 
 
