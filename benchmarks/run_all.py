@@ -18,6 +18,7 @@ import egm_link  # noqa: E402
 import fake_camera_render  # noqa: E402
 import fill_control  # noqa: E402
 import fill_pairs  # noqa: E402
+import fleet_sync  # noqa: E402
 import flow_control  # noqa: E402
 import layer_height  # noqa: E402
 import mqtt_delivery  # noqa: E402
@@ -36,7 +37,8 @@ def main() -> int:
     for module in (thesis_tables, rounded_beads, fill_pairs, profiler_speed, clock_offset,
                    robot_link, egm_link, capture_positions, fake_camera_render, stereo_camera,
                    stereo_calibration, actuator_write, flow_control, layer_height, fill_control,
-                   daemon_latency, simulated_cell, sim_cell_calibrated, asbuilt_map, mqtt_delivery):
+                   daemon_latency, simulated_cell, sim_cell_calibrated, asbuilt_map, mqtt_delivery,
+                   fleet_sync):
         start = time.perf_counter()
         takes_argv = module in (daemon_latency, sim_cell_calibrated, egm_link, asbuilt_map,
                                  mqtt_delivery)
