@@ -17,14 +17,9 @@ import time
 from pathlib import Path
 
 import paho.mqtt.client as paho
+from ports import free_port
 
 START_S = 10.0  # a bound on a broker that does not come up, not a timing
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Broker:

@@ -8,10 +8,11 @@ from __future__ import annotations
 import glob
 import os
 import shutil
-import socket
 import subprocess
 import tempfile
 from pathlib import Path
+
+from ports import free_port
 
 
 def pg_bin() -> Path | None:
@@ -43,9 +44,7 @@ class Postgres:
         assert bin_dir is not None, "no PostgreSQL here"
         self.bin = bin_dir
         self.dir = Path(tempfile.mkdtemp(prefix="cellctl-pg-"))
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = int(s.getsockname()[1])
+        self.port = free_port()
         self.data = self.dir / "data"
         self.as_user: list[str] = []
         if os.geteuid() == 0:

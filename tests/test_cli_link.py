@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
+
+from ports import free_port
 
 from cellctl.cli import main
 from cellctl.commands.run import serve
@@ -20,14 +21,8 @@ def _state_in(directory) -> list[str]:
             f"service.control_socket={directory / 'c.sock'}"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 async def test_run_records_every_robot_message(tmp_path):
-    port, record = _free_port(), tmp_path / "robot.jsonl"
+    port, record = free_port(), tmp_path / "robot.jsonl"
     settings = load_settings(None, [f"robot.listen_port={port}", f"robot.record={record}",
                                     *_state_in(tmp_path)])
     daemon = asyncio.create_task(serve(settings, for_s=3.0))
@@ -56,7 +51,7 @@ def test_fake_robot_names_a_bad_job_file(tmp_path, capsys):
 
 
 def test_fake_robot_against_a_daemon(capsys, tmp_path):
-    port = _free_port()
+    port = free_port()
 
     async def both() -> None:
         daemon = asyncio.create_task(serve(load_settings(None, [f"robot.listen_port={port}",

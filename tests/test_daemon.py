@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from ports import free_port
 
 from cellctl.config import load_settings
 from cellctl.faults import FaultLog
@@ -49,14 +50,8 @@ def _store(settings) -> RunStore:
     return RunStore(settings.store.path, cell="test", settings={})
 
 
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 async def test_a_valve_that_cannot_be_reached_stops_the_start_and_says_which(tmp_path):
-    port = _closed_port()
+    port = free_port()
     settings = _settings(tmp_path, "actuator.driver=modbus-tcp", f"actuator.port={port}",
                          "actuator.timeout_s=0.2", "actuator.retries=0")
     faults = FaultLog()

@@ -10,7 +10,6 @@ import math
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from ports import free_port
 
 from cellctl.cli import main as cli
 from cellctl.config import load_settings
@@ -389,9 +389,7 @@ async def test_rtu_late_write_echo_is_not_read_as_the_setpoint():
 
 
 async def test_connect_failure_names_what_to_check():
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # nobody listens there
     actuator = ModbusActuator(section(f"port={port}"))
     with pytest.raises(ActuatorError, match=f"127.0.0.1:{port}.*cannot connect.*actuator.port"):
         await actuator.connect()
@@ -477,9 +475,7 @@ def test_valve_set_reports_a_refusal(capsys):
 
 
 def test_valve_set_with_no_device(capsys):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     assert cli(["valve", "set", "1.0", *sum((["--set", o] for o in FAST), []),
                 "--set", f"actuator.port={port}"]) == 1
     assert "cannot connect" in capsys.readouterr().err
