@@ -16,10 +16,13 @@ every process free to use every core is printed too ("shared"), for the record: 
 daemon's latency measures its time-sharing with the simulation.
 
 With `--set asbuilt.enabled=true` the as-built map is fused too, its worker process on the
-simulated cell's CPUs (on a cell PC: a core of its own). Target: p99 <= 10 ms. Also printed:
-the part before profiling (arrival to the frame being taken: the pose wait and the queue),
-where the rest goes per run (the frame's slices measured and handed on, the control step's
-write request sent, its answer in: Feedback.latency_stages), and the machine's noise floor.
+simulated cell's CPUs (on a cell PC: a core of its own). With `--set opcua.enabled=true`
+the OPC UA server runs in the daemon (its thread shares the daemon's CPU) and a client, in a
+process on the simulated cell's CPUs, is subscribed at 100 ms through every run.
+Target: p99 <= 10 ms. Also printed: the part before profiling (arrival to the frame being
+taken: the pose wait and the queue), where the rest goes per run (the frame's slices
+measured and handed on, the control step's write request sent, its answer in:
+Feedback.latency_stages), and the machine's noise floor.
 Run: .venv/bin/python benchmarks/daemon_latency.py [--runs N] [--shared-runs N] [--set K=V]
 """
 
@@ -27,19 +30,25 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import gc
+import multiprocessing as mp
 import os
 import sqlite3
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import numpy as np  # noqa: E402
 from _common import check, hiccups, machine, summary  # noqa: E402
+from opcua_changes import watch  # noqa: E402
+from ports import free_port  # noqa: E402
 
-from cellctl.config import load_settings  # noqa: E402
+from cellctl.config import Settings, load_settings  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
 
@@ -50,11 +59,14 @@ STAGES: list[dict[str, dict[str, float]]] = []  # each run's Feedback.latency_st
 
 
 def _run(db: Path, scenario: str, peer_cpus: set[int] | None) -> tuple[np.ndarray, np.ndarray]:
+    opcua = [f"opcua.endpoint=opc.tcp://127.0.0.1:{free_port()}/cellctl"] \
+        if "opcua.enabled=true" in SETS else []
     settings = load_settings(None, ["logging.level=error", "camera.fake.render_priority=idle",
-                                    *SETS, *([f"asbuilt.worker_cpus={sorted(peer_cpus)}"]
-                                             if peer_cpus else [])])
+                                    *SETS, *opcua, *([f"asbuilt.worker_cpus={sorted(peer_cpus)}"]
+                                                     if peer_cpus else [])])
     gc.collect()
-    result = asyncio.run(simulate(settings, scenario, db_path=db, peer_cpus=peer_cpus))
+    with _scada(settings, peer_cpus, db.parent):
+        result = asyncio.run(simulate(settings, scenario, db_path=db, peer_cpus=peer_cpus))
     STAGES.append(result.latency_stages_ms)
     con = sqlite3.connect(db)
     try:
@@ -64,6 +76,26 @@ def _run(db: Path, scenario: str, peer_cpus: set[int] | None) -> tuple[np.ndarra
     finally:
         con.close()
     return rows[:, 0], rows[:, 1]
+
+
+@contextlib.contextmanager
+def _scada(settings: Settings, cpus: set[int] | None, tmp: Path) -> Iterator[None]:
+    """With opcua on: a plant's client subscribed at 100 ms through the run, in a process of
+    its own on the simulated cell's CPUs (benchmarks/opcua_changes.py's)."""
+    if not settings.opcua.enabled:
+        yield
+        return
+    ctx = mp.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    client = ctx.Process(target=watch, args=(settings.opcua.endpoint, settings.cell.name,
+                                             str(tmp / "scada.json"), ready, stop, cpus))
+    client.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        client.join(30)
+        print(f"    OPC UA client subscribed: {ready.is_set()}")
 
 
 def _line(name: str, ms: np.ndarray) -> str:

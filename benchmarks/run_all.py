@@ -22,6 +22,7 @@ import fleet_sync  # noqa: E402
 import flow_control  # noqa: E402
 import layer_height  # noqa: E402
 import mqtt_delivery  # noqa: E402
+import opcua_changes  # noqa: E402
 import profiler_speed  # noqa: E402
 import robot_link  # noqa: E402
 import rounded_beads  # noqa: E402
@@ -38,10 +39,10 @@ def main() -> int:
                    robot_link, egm_link, capture_positions, fake_camera_render, stereo_camera,
                    stereo_calibration, actuator_write, flow_control, layer_height, fill_control,
                    daemon_latency, simulated_cell, sim_cell_calibrated, asbuilt_map, mqtt_delivery,
-                   fleet_sync):
+                   fleet_sync, opcua_changes):
         start = time.perf_counter()
         takes_argv = module in (daemon_latency, sim_cell_calibrated, egm_link, asbuilt_map,
-                                 mqtt_delivery)
+                                 mqtt_delivery, opcua_changes)
         status |= module.main([]) if takes_argv else module.main()
         print(f"({module.__name__}: {time.perf_counter() - start:.0f} s)\n")
     return status

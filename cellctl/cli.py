@@ -15,6 +15,7 @@ from cellctl.commands import (
     demo,
     fake,
     faults,
+    opcua_user,
     profile,
     record,
     replay,
@@ -30,7 +31,7 @@ from cellctl.config import ConfigError, load_settings
 from cellctl.log import configure_logging
 
 COMMANDS = (run, simulate, record, replay, runs, report, asbuilt, faults, status, sync,
-            profile, check_config, calibrate, fake, demo, valve)
+            opcua_user, profile, check_config, calibrate, fake, demo, valve)
 
 
 def common_options() -> argparse.ArgumentParser:

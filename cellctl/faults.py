@@ -184,6 +184,13 @@ CATALOGUE: dict[str, FaultSpec] = {
         "Check the reason in the detail: no_frame (camera fps, USB load, capture.behind_max_mm), "
         "out_of_view (camera.mount, the window), no_pose (the robot link), bead_end (the tool "
         "left before the bead's end was seen: capture.end_clearance_mm)."),
+    "OPCUA_SETUP": FaultSpec(
+        "critical", "The OPC UA server cannot start; the daemon stops.",
+        "opcua.enabled is on, but a file the settings name (opcua.users_file, certificate, "
+        "private_key, trusted_clients) is missing or unreadable, or the endpoint's port is in "
+        "use by another program.",
+        "Fix what the detail names (another server on the port: set opcua.endpoint), or set "
+        "opcua.enabled: false."),
     "MQTT_SETUP": FaultSpec(
         "critical", "The MQTT settings cannot be used; the daemon stops.",
         "mqtt.enabled is on, but a file the settings name (mqtt.password_file, tls_ca, "

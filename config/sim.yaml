@@ -201,3 +201,19 @@ fleet:
   # `cellctl sync`: this cell's runs pushed to the fleet's PostgreSQL (docs/plant.md).
   postgres: null          # e.g. postgresql://cellctl@fleet-db/fleet (the password in ~/.pgpass)
   every_s: 5.0            # `cellctl sync --follow`: between syncs
+
+opcua:
+  # An OPC UA server after OPC UA for Machinery (OPC 40001-1) for the plant's MES and SCADA
+  # (docs/plant.md): identification, MachineryItemState, the live state, faults as events.
+  enabled: false          # true: serve at endpoint, in a thread of its own
+  endpoint: opc.tcp://127.0.0.1:4840/cellctl   # anonymous access only on a loopback host
+  users_file: null        # name:hash lines (`cellctl opcua-user NAME --file F`): no anonymous
+  certificate: null       # the server's certificate (DER/PEM): Basic256Sha256 on
+  private_key: null       # its key
+  trusted_clients: null   # a directory of the client certificates that may connect
+  manufacturer: cellctl   # MachineIdentification
+  model: cellctl additive manufacturing cell
+  serial_number: null     # default: cell.name
+  year_of_construction: null
+  update_s: 0.1           # the live values refreshed this often (job events at once)
+  start_timeout_s: 30.0   # building the address space takes a few seconds

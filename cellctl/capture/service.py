@@ -59,6 +59,7 @@ class CaptureService:
         self.buffer = buffer
         self.camera = camera
         self.faults = faults
+        self.failed = False  # the camera failed for good (CAMERA_FAILED): no more slices
         self._sink = sink
         self._record_to = record_to
         self._record_all = record_all_frames
@@ -147,6 +148,7 @@ class CaptureService:
                 try:
                     frame = getter.result()
                 except SlotClosed as exc:
+                    self.failed = True
                     self.faults.raise_fault("CAMERA_FAILED", str(exc), "no more slices measured")
                     return
                 await self._process(frame)
@@ -207,7 +209,7 @@ class CaptureService:
     def snapshot(self) -> dict[str, Any]:
         p = self.pipeline
         c = p.scheduler.counters if p else None
-        return {"frames_read": self.pump.frames if self.pump else 0,
+        return {"failed": self.failed, "frames_read": self.pump.frames if self.pump else 0,
                 "frames_dropped_in_slot": self.slot.dropped if self.pump else 0,
                 "frames_used": c.frames if c else 0,
                 "frames_without_pose": c.frames_without_pose if c else 0,

@@ -6,6 +6,7 @@ Unknown keys are errors (a typo must never be silently ignored on a machine that
 from __future__ import annotations
 
 import ipaddress
+import re
 from typing import Literal
 
 import numpy as np
@@ -484,6 +485,61 @@ class FleetSection(_Section):
                            "between syncs")
 
 
+class OpcUaSection(_Section):
+    """`opcua`: an OPC UA server in the daemon after OPC UA for Machinery's basics (OPC
+    40001-1): identification, MachineryItemState, the live state, faults as events
+    (docs/plant.md). Off by default; it runs in its own thread and never holds up the capture
+    path or the control."""
+
+    enabled: bool = Field(False, description="serve OPC UA at endpoint")
+    endpoint: str = Field("opc.tcp://127.0.0.1:4840/cellctl", description="opc.tcp://HOST:PORT"
+                          "/PATH; anonymous access is served only on a loopback host")
+    users_file: str | None = Field(None, min_length=1, description="user:hash lines made by "
+                                   "`cellctl opcua-user`: username/password login, no anonymous")
+    certificate: str | None = Field(None, min_length=1, description="the server's certificate "
+                                    "(DER or PEM): Basic256Sha256 Sign and SignAndEncrypt on")
+    private_key: str | None = Field(None, min_length=1, description="the certificate's key")
+    trusted_clients: str | None = Field(None, min_length=1, description="a directory of the "
+                                        "client certificates that may open a secure channel")
+    manufacturer: str = Field("cellctl", min_length=1, description="MachineIdentification's "
+                              "Manufacturer")
+    model: str = Field("cellctl additive manufacturing cell", min_length=1,
+                       description="MachineIdentification's Model")
+    serial_number: str | None = Field(None, min_length=1, description="MachineIdentification's "
+                                      "SerialNumber (default cell.name)")
+    year_of_construction: int | None = Field(None, ge=1950, le=2200,
+                                             description="MachineIdentification's")
+    update_s: float = Field(0.1, ge=0.02, le=5.0, description="the live values are refreshed "
+                            "this often (job events at once)")
+    start_timeout_s: float = Field(30.0, ge=1.0, le=300.0, description="the server's start-up "
+                                   "(its address space takes a few seconds to build)")
+
+    @field_validator("endpoint")
+    @classmethod
+    def _opc_tcp(cls, v: str) -> str:
+        opcua_host(v)
+        return v
+
+
+def opcua_host(endpoint: str) -> str:
+    """The host of an opc.tcp:// endpoint; ValueError naming what is wrong otherwise."""
+    m = re.fullmatch(r"opc\.tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})(/[^\s]*)?",
+                     endpoint)
+    if m is None or not 1 <= int(m.group(2)) <= 65535:
+        raise ValueError(f"endpoint {endpoint!r}: give opc.tcp://HOST:PORT/PATH, e.g. "
+                         f"opc.tcp://127.0.0.1:4840/cellctl")
+    return m.group(1).strip("[]")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class Settings(_Section):
     cell: CellSection = CellSection()
     logging: LoggingSection = LoggingSection()
@@ -498,6 +554,7 @@ class Settings(_Section):
     asbuilt: AsbuiltSection = AsbuiltSection()
     mqtt: MqttSection = MqttSection()
     fleet: FleetSection = FleetSection()
+    opcua: OpcUaSection = OpcUaSection()
 
     @model_validator(mode="after")
     def _actuator_bounds(self) -> Settings:
@@ -536,6 +593,30 @@ class Settings(_Section):
             raise KeyedError(("mqtt", "tls_key"), "tls_cert and tls_key go together")
         if m.tls_cert is not None and m.tls_ca is None:
             raise KeyedError(("mqtt", "tls_ca"), "a client certificate needs TLS: give tls_ca")
+        return self
+
+    @model_validator(mode="after")
+    def _opcua_access(self) -> Settings:
+        """Anonymous access only on localhost: a remote endpoint needs users or certificates,
+        and a password never crosses the network in the clear."""
+        o = self.opcua
+        if (o.certificate is None) != (o.private_key is None):
+            raise KeyedError(("opcua", "private_key"), "certificate and private_key go together")
+        if o.trusted_clients is not None and o.certificate is None:
+            raise KeyedError(("opcua", "trusted_clients"), "trusted client certificates need "
+                             "the server's own: give certificate and private_key")
+        if is_loopback(opcua_host(o.endpoint)):
+            return self
+        if o.certificate is None:
+            raise KeyedError(("opcua", "endpoint"), (
+                f"{o.endpoint} is not a loopback address: anonymous access is served only on "
+                f"localhost, and a password would cross the network in the clear; give "
+                f"certificate and private_key (with users_file or trusted_clients), or serve "
+                f"on opc.tcp://127.0.0.1:PORT"))
+        if o.users_file is None and o.trusted_clients is None:
+            raise KeyedError(("opcua", "trusted_clients"), (
+                f"{o.endpoint} is not a loopback address: without users_file, give the client "
+                f"certificates it accepts (trusted_clients)"))
         return self
 
     @model_validator(mode="after")

@@ -5,9 +5,10 @@ asyncio loop, with the run store and the fault log (ARCHITECTURE.md, "Data flow"
 same daemon on fake devices that speak the real protocols. What differs between them is only
 which devices are passed in.
 
-Start-up checks every device in turn and stops at the first that fails, with a fault that
-names it and what to do (`StartupError`); the actuator, if it came up, is left at its safe
-value. READY=1 goes to systemd only once everything is up. The watchdog is fed by the control
+Start-up brings the OPC UA server up first (if on: its address space takes seconds of CPU,
+which must not compete with a live pose stream), then checks every device in turn and stops
+at the first that fails, with a fault that names it and what to do (`StartupError`); the
+actuator, if it came up, is left at its safe value. READY=1 goes to systemd only once everything is up. The watchdog is fed by the control
 loop's steps while the actuator takes its writes (a stuck loop, or a valve that stopped
 answering for longer than `WatchdogSec`, gets the daemon restarted; the device's own
 watchdog holds the safe output meanwhile). Without a camera (link only) the link's
@@ -45,6 +46,7 @@ from cellctl.link.protocol import BeadEnd, BeadStart, JobEnd, JobStart, LayerSta
 from cellctl.link.server import RobotLink, pose_state, recent_latency
 from cellctl.log import get_logger
 from cellctl.plant.mqtt import MqttPublisher, MqttSetupError
+from cellctl.plant.opcua import OpcUaServer, OpcUaSetupError, view_of
 from cellctl.service.control_loop import ControlLoop, PlannedSpeed, PoseSpeed, StartGate
 from cellctl.service.feedback import Feedback
 from cellctl.service.notify import SystemdNotifier
@@ -154,6 +156,11 @@ class CellDaemon:
             self.faults.subscribe(self.mqtt.put_fault)
             if store is not None:
                 store.on_commit = self.mqtt.put_slices
+        self.opcua: OpcUaServer | None = None
+        self._last_view = -float("inf")
+        if settings.opcua.enabled:  # the plant's MES and SCADA (plant/opcua.py)
+            self.opcua = OpcUaServer(settings.opcua, settings.cell.name)
+            self.faults.subscribe(self.opcua.put_fault)
 
     def _next_layer_from_map(self, fusion: LiveFusion) -> None:
         """Each layer's factors from the map of the one below (asbuilt/next_layer.py), into
@@ -265,6 +272,13 @@ class CellDaemon:
             if done is not None:
                 self._layers_done.append(done)
             self.mqtt.state_changed()
+        self._publish_view()
+
+    def _publish_view(self, *, up: bool = True) -> None:
+        """The OPC UA server's view of the daemon (a job event, every opcua.update_s)."""
+        if self.opcua is not None:
+            self._last_view = time.monotonic()
+            self.opcua.publish(view_of(self.status(), up=up), time.time())
 
     def _publish_done_layers(self, *, all_: bool = False) -> None:
         """Each ended layer's summary, once the capture has closed its last bead (its last
@@ -280,7 +294,10 @@ class CellDaemon:
 
     def _flush_faults(self, now: float) -> None:
         """Once a second: the counts of faults folded as repeats reach the journal and the
-        store when their window ends, not only at shutdown; the ended layers' summaries."""
+        store when their window ends, not only at shutdown; the ended layers' summaries.
+        Every opcua.update_s: the OPC UA server's view."""
+        if self.opcua is not None and now - self._last_view >= self.settings.opcua.update_s:
+            self._publish_view()
         if now - self._last_flush >= 1.0:
             self._last_flush = now
             self.faults.flush(due_only=True)
@@ -305,6 +322,13 @@ class CellDaemon:
 
     async def _start(self) -> None:
         r = self.settings.robot
+        if self.opcua is not None:  # first: its address space takes seconds of CPU to build,
+            try:  # which must not hold up a link that already takes the robot's poses
+                await self.opcua.start()
+                self._started.append("opcua")
+            except OpcUaSetupError as exc:
+                raise StartupError("OPCUA_SETUP", "OPC UA server", str(exc)) from None
+            self._publish_view()
         try:
             await self.link.start()
             self._started.append("link")
@@ -392,7 +416,8 @@ class CellDaemon:
                 self._feed_watchdog(time.monotonic())
             self._flush_faults(time.monotonic())
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), 0.5)
+                await asyncio.wait_for(stop.wait(), 0.5 if self.opcua is None
+                                       else min(0.5, self.settings.opcua.update_s))
 
     async def shutdown(self) -> None:
         """The safe value, then the store, then the devices. Safe to call twice."""
@@ -414,6 +439,9 @@ class CellDaemon:
         if self.mqtt is not None and "mqtt" in self._started:
             self._publish_done_layers(all_=True)
             await self.mqtt.close()  # after the capture's last commit: every slice goes out
+        if self.opcua is not None and "opcua" in self._started:
+            self._publish_view(up=False)  # NotAvailable, then the server goes
+            await self.opcua.close()
         if self.egm is not None and "egm" in self._started:
             await self.egm.close()
         if "link" in self._started:
@@ -487,6 +515,8 @@ class CellDaemon:
                            **c.counters.__dict__}
         if self.mqtt is not None:
             out["mqtt"] = self.mqtt.snapshot()
+        if self.opcua is not None:
+            out["opcua"] = self.opcua.snapshot()
         out["faults"] = self.faults.counts_snapshot()
         return out
 
