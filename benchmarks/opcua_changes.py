@@ -11,8 +11,10 @@ interval, and stamps every notification as it arrives.
   both clocks are this machine's wall clock.
 - **Whole**: every bead the run database holds must be seen by the client, in order, and
   both layers; a change the client missed counts as a failure, not as a gap in the figures.
-- The run's frame-to-valve p99 with the server on and a client subscribed is printed beside
-  (benchmarks/daemon_latency.py is the measure of record for that target).
+- The run's frame-to-valve p99 with the server on and a client subscribed is printed beside,
+  with every process on both cores ("shared": the simulated cell's rendering, the client and
+  the daemon time-share them); benchmarks/daemon_latency.py --set opcua.enabled=true, with
+  the daemon on a core of its own as on a cell PC, is the measure of record for that target.
 Run: .venv/bin/python benchmarks/opcua_changes.py [--runs 1]   (~45 s a run)
 """
 
@@ -144,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging("json", "error")
     print(f"== OPC UA: a client at {PUBLISHING_MS} ms sees layer and bead changes, {machine()}")
     print("| run | beads stored | beads seen in order | layers seen | changes | latency p50 ms | "
-          "p99 ms | max ms | states seen | frame-to-valve p99 ms |")
+          "p99 ms | max ms | states seen | frame-to-valve p99 ms, shared cores |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = []
     for n in range(args.runs):

@@ -8,11 +8,11 @@ which devices are passed in.
 Start-up brings the OPC UA server up first (if on: its address space takes seconds of CPU,
 which must not compete with a live pose stream), then checks every device in turn and stops
 at the first that fails, with a fault that names it and what to do (`StartupError`); the
-actuator, if it came up, is left at its safe value. READY=1 goes to systemd only once everything is up. The watchdog is fed by the control
-loop's steps while the actuator takes its writes (a stuck loop, or a valve that stopped
-answering for longer than `WatchdogSec`, gets the daemon restarted; the device's own
-watchdog holds the safe output meanwhile). Without a camera (link only) the link's
-supervisor feeds it.
+actuator, if it came up, is left at its safe value. READY=1 goes to systemd only once
+everything is up. The watchdog is fed by the control loop's steps while the actuator takes
+its writes (a stuck loop, or a valve that stopped answering for longer than `WatchdogSec`,
+gets the daemon restarted; the device's own watchdog holds the safe output meanwhile).
+Without a camera (link only) the link's supervisor feeds it.
 
 Shutdown: the safe value first, then the store flushed (pending fault repeats, the run
 marked finished), then the camera, the link and the actuator closed.
