@@ -4,9 +4,10 @@ a user would, measured width against what the process laid, per layer.
 For each camera model (`camera.fake.sensor`: model, stereo):
 1. uncalibrated: `cellctl simulate nominal`;
 2. calibrated as a cell engineer does it: reference beads through that camera (`cellctl fake
-   reference-beads`, 12 single beads of the cell's material on the bare plate, seed 7), then
-   `cellctl calibrate beads` on them (offset + gain, the cross-section family chosen), then
-   `cellctl simulate nominal --config CAL.yaml`.
+   reference-beads --walls 6`: 12 single beads of the cell's material on the bare plate, seed
+   7, and 6 two-layer single-bead walls, seed 8), then `cellctl calibrate beads` on them
+   (offset + gain on the plate beads, the cross-section family chosen, the camera's smear
+   chosen on the walls), then `cellctl simulate nominal --config CAL.yaml`.
 Each run is scored on its run database as the report does (report.summary.laid_summaries):
 every ok slice of a laid bead, from a bead width after its start to a bead width before its
 end, measured minus laid width. Targets (issue 13): per layer, mean within +-0.1 mm, RMS <=
@@ -35,13 +36,18 @@ from _common import check, machine, summary  # noqa: E402
 from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
-from cellctl.evaluation.reference_beads import reference_beads, write_reference  # noqa: E402
+from cellctl.evaluation.reference_beads import (  # noqa: E402
+    reference_beads,
+    reference_walls,
+    write_reference,
+)
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.report.data import load_run  # noqa: E402
 from cellctl.report.summary import laid_summaries  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
 
 MEAN_MM, RMS_MM = 0.1, 0.15
+WALLS = 6  # two-layer single-bead walls among the reference: they choose the camera's smear
 
 
 def run(settings, db: Path) -> tuple[list, np.ndarray]:
@@ -53,7 +59,8 @@ def run(settings, db: Path) -> tuple[list, np.ndarray]:
 def calibrate(sensor: str, tmp: Path) -> Path:
     """The user's calibration through this camera: CAL.yaml's path."""
     settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error"])
-    ref = write_reference(settings.camera, reference_beads(12, seed=7), tmp / f"ref-{sensor}")
+    ref = write_reference(settings.camera, reference_beads(12, seed=7) +
+                          reference_walls(WALLS, seed=8), tmp / f"ref-{sensor}")
     cal = tmp / f"cal-{sensor}.yaml"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
@@ -62,9 +69,10 @@ def calibrate(sensor: str, tmp: Path) -> Path:
         raise SystemExit(f"cellctl calibrate beads failed for {sensor}: exit {rc}")
     made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
     w, a = made["sensor"]["width"], made["sensor"]["area"]
-    print(f"  {sensor}: calibrated on 12 reference beads, profiler.shape {made['shape']}; width "
-          f"{w['offset_mm']:+.4f} mm + {w['gain']:.4f} x measured, area {a['offset_mm2']:+.4f} "
-          f"mm^2 + {a['gain']:.4f} x measured")
+    print(f"  {sensor}: calibrated on 12 reference beads and {WALLS} two-layer walls, "
+          f"profiler.shape {made['shape']}; width {w['offset_mm']:+.4f} mm + {w['gain']:.4f} x "
+          f"measured, area {a['offset_mm2']:+.4f} mm^2 + {a['gain']:.4f} x measured, smear_px "
+          f"{made['sensor']['smear_px']:g} (the walls' choice)")
     return cal
 
 

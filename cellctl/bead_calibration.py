@@ -3,12 +3,21 @@ width and height were measured by hand (issue 13, item 3): read the reference fi
 each bead as `cellctl profile` does with no correction, fit the correction's terms by least
 squares, and give the residuals before and after. Pure numpy; every refusal is a
 CalibrationError whose message names what is wrong and what is allowed.
+
+Beads on the plate fit the terms. Beads that stand on a layer (`on_layer_mm`: the top of a
+two-layer single-bead wall, its height above the plate) choose the camera's smear instead
+(`profiler.sensor.smear_px`, drop_guard.py): how much of a later layer's flank beside the drop
+to the plate the profiler leaves out. No plate bead shows it, and it is the camera's: the
+sensor model reads walls best at 2.5 px, the stereo pair at 1.5 (docs/profiler.md). The walls
+do not enter the terms' fit: their reading is offset from a plate bead's by an amount that
+depends on what stands beside them, so a term fitted on lone walls over-corrects a wall of
+many beads (session 14 measured it).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +47,10 @@ TERMS = ("gain", "across", "distance")  # the offset is always fitted
 DEFAULT_TERMS = ("gain",)  # what 12 stereo beads support (docs/profiler.md)
 CANDIDATE_SHAPES = ("parabolic", "cosine", "elliptical")  # tried besides the configured one
 _ENTRY_KEYS = {"frame", "width_mm", "height_mm"}
-_OPTIONAL_KEYS = {"area_mm2"}  # weighed: mass / (density x length); on every bead or none
+_OPTIONAL_KEYS = {"area_mm2", "on_layer_mm"}  # area weighed: mass / (density x length), on
+# every bead or none; on_layer_mm: the bead stands on a layer whose top is that high (a wall)
+ON_LAYER_RANGE_MM = (0.2, 500.0)
+SMEAR_CANDIDATES_PX = tuple(0.5 * i for i in range(9))  # 0 .. 4 px: what the walls choose from
 
 
 class CalibrationError(Exception):
@@ -52,6 +64,7 @@ class ReferenceBead:
     height_mm: float
     where: str  # file:line of the entry
     area_mm2: float | None = None
+    on_layer_mm: float | None = None  # the top of the layer it stands on (None: the plate)
 
 
 @dataclass(frozen=True)
@@ -82,7 +95,7 @@ def read_reference(path: str | Path) -> list[ReferenceBead]:
                 or set(entry) - _ENTRY_KEYS - _OPTIONAL_KEYS):
             got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
             raise CalibrationError(f"{where}: beads[{i}] must have the keys frame, width_mm, "
-                                   f"height_mm and may have area_mm2; got {got}")
+                                   f"height_mm and may have area_mm2, on_layer_mm; got {got}")
         frame = entry["frame"]
         if not isinstance(frame, str) or not frame:
             raise CalibrationError(f"{where}: beads[{i}].frame must be a path (a .npz depth "
@@ -90,7 +103,8 @@ def read_reference(path: str | Path) -> list[ReferenceBead]:
         sizes = []
         for key, (lo, hi), unit in (("width_mm", WIDTH_RANGE_MM, "mm"),
                                     ("height_mm", HEIGHT_RANGE_MM, "mm"),
-                                    ("area_mm2", AREA_RANGE_MM2, "mm^2")):
+                                    ("area_mm2", AREA_RANGE_MM2, "mm^2"),
+                                    ("on_layer_mm", ON_LAYER_RANGE_MM, "mm")):
             value = entry.get(key)
             if value is None and key in _OPTIONAL_KEYS:
                 sizes.append(None)
@@ -101,25 +115,35 @@ def read_reference(path: str | Path) -> list[ReferenceBead]:
                                        f"number of {unit} from {lo:g} to {hi:g}")
             sizes.append(float(value))
         frame_path = Path(frame) if Path(frame).is_absolute() else path.parent / frame
-        out.append(ReferenceBead(frame_path, sizes[0], sizes[1], where, sizes[2]))
-    with_area = [b.area_mm2 is not None for b in out]
+        out.append(ReferenceBead(frame_path, sizes[0], sizes[1], where, sizes[2], sizes[3]))
+    walls = [b for b in out if b.on_layer_mm is not None]
+    out = [b for b in out if b.on_layer_mm is None] + walls  # the plate's first
+    if walls and len(walls) < MIN_BEADS:
+        raise CalibrationError(f"{walls[0].where}: {len(walls)} bead(s) on a layer "
+                               f"(on_layer_mm); choosing the camera's smear needs at least "
+                               f"{MIN_BEADS}, or none")
+    with_area = [b.area_mm2 is not None for b in out if b.on_layer_mm is None]
     if any(with_area) and not all(with_area):
         first = out[with_area.index(not with_area[0])].where
         raise CalibrationError(f"{first}: area_mm2 is given on some beads and not on others; "
                                "give it on every bead (it fits the area's own correction) or "
                                "on none")
-    if len(out) < MIN_BEADS:
-        raise CalibrationError(f"{path}: {len(out)} reference bead(s); a calibration needs "
-                               f"at least {MIN_BEADS}")
+    plate = len(out) - len(walls)
+    if plate < MIN_BEADS:
+        raise CalibrationError(f"{path}: {plate} reference bead(s) on the plate; a "
+                               f"calibration needs at least {MIN_BEADS}")
     return out
 
 
 def measure_reference(bead: ReferenceBead, params: ProfilerParams,
-                      plane_correction: np.ndarray) -> MeasuredBead:
-    """The bead measured as `cellctl profile` reads its frame(s), with no sensor correction
-    (the fit replaces any correction, it does not compose with it)."""
-
-    raw = params.model_copy(update={"sensor": SensorParams()})
+                      plane_correction: np.ndarray, smear_px: float | None = None
+                      ) -> MeasuredBead:
+    """The bead measured as `cellctl profile` reads its frame(s) (a bead on a layer as the
+    daemon reads a later layer's, with the smear guard at `smear_px`, default the
+    configured), with no sensor correction (the fit replaces any correction, it does not
+    compose with it)."""
+    smear = params.sensor.smear_px if smear_px is None else smear_px
+    raw = params.model_copy(update={"sensor": SensorParams(smear_px=smear)})
     frames = []
     for path, kind in expand_paths([str(bead.frame)]):
         if kind != "frame":
@@ -130,7 +154,7 @@ def measure_reference(bead: ReferenceBead, params: ProfilerParams,
             frames.append(load_frame(path))
         except InputError as exc:
             raise CalibrationError(f"{bead.where}: {exc}") from None
-    profiles = measure_bead(frames, raw, plane_correction)
+    profiles = measure_bead(frames, raw, plane_correction, on_layer_mm=bead.on_layer_mm)
     bad = [(f.source, p.reason) for f, p in zip(frames, profiles, strict=True) if not p.ok]
     if bad:
         source, reason = bad[0]
@@ -231,8 +255,11 @@ def residuals(beads: list[MeasuredBead], sensor: SensorParams) -> np.ndarray:
 @dataclass(frozen=True)
 class Fit:
     shape: str  # the profiler.shape the beads were measured with
-    beads: list[MeasuredBead]
+    beads: list[MeasuredBead]  # on the plate: what the terms are fitted on
     sensor: SensorParams
+    walls: list[MeasuredBead] = field(default_factory=list)  # on a layer, at sensor.smear_px
+    walls_before: list[MeasuredBead] = field(default_factory=list)  # at the configured smear
+    smear_rms_mm: dict[float, float] = field(default_factory=dict)  # candidate -> walls' RMS
 
     @property
     def score(self) -> float:
@@ -250,17 +277,50 @@ def calibrate(refs: list[ReferenceBead], params: ProfilerParams, plane_correctio
     is skipped, its reason in the list of every attempt."""
     tried: list[Fit | str] = []
     order = [params.shape] + [s for s in shapes if s != params.shape]
+    plate = [r for r in refs if r.on_layer_mm is None]
+    walls = [r for r in refs if r.on_layer_mm is not None]
+    configured = SensorParams(smear_px=params.sensor.smear_px)
     for shape in order:
         p = params.model_copy(update={"shape": shape})
         try:
-            beads = [measure_reference(r, p, plane_correction) for r in refs]
-            tried.append(Fit(shape, beads, fit(beads, terms)))
+            beads = [measure_reference(r, p, plane_correction) for r in plate]
+            sensor = fit(beads, terms).model_copy(update={"smear_px": configured.smear_px})
+            tried.append(Fit(shape, beads, sensor))
         except CalibrationError as exc:
             if shape == params.shape:
                 raise
             tried.append(f"shape {shape}: {exc}")
     best = min((t for t in tried if isinstance(t, Fit)), key=lambda t: t.score)
+    if walls:
+        best = _choose_smear(best, walls, params.model_copy(update={"shape": best.shape}),
+                             plane_correction)
+        tried = [best if isinstance(t, Fit) and t.shape == best.shape else t for t in tried]
     return best, tried
+
+
+def _choose_smear(best: Fit, walls: list[ReferenceBead], params: ProfilerParams,
+                  plane_correction: np.ndarray) -> Fit:
+    """The smear the walls read best with, through the plate's fit: the least width RMS over
+    SMEAR_CANDIDATES_PX (the smaller on a tie). A wall that measures nothing at a candidate
+    rules the candidate out; one that measures nothing at every candidate is refused."""
+    measured: dict[float, list[MeasuredBead]] = {}
+    rms: dict[float, float] = {}
+    reasons = []
+    for smear in SMEAR_CANDIDATES_PX:
+        try:
+            got = [measure_reference(w, params, plane_correction, smear) for w in walls]
+        except CalibrationError as exc:
+            reasons.append(str(exc))
+            continue
+        measured[smear] = got
+        rms[smear] = float(np.sqrt(np.mean(residuals(got, best.sensor)[:, 0] ** 2)))
+    if not rms:
+        raise CalibrationError(f"no bead on a layer measures at any smear: {reasons[0]}")
+    chosen = min(rms, key=lambda k: (round(rms[k], 4), k))
+    before = measured.get(params.sensor.smear_px) or [
+        measure_reference(w, params, plane_correction) for w in walls]
+    return replace(best, sensor=best.sensor.model_copy(update={"smear_px": chosen}),
+                   walls=measured[chosen], walls_before=before, smear_rms_mm=rms)
 
 
 def calibration_yaml(sensor: SensorParams, shape: str, header: list[str]) -> str:

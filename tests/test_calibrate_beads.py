@@ -105,6 +105,18 @@ def test_refuses_fewer_than_three_beads(frames, tmp_path, capsys):
     _refused(capsys, ref, tmp_path / "CAL.yaml", "2 reference bead(s)", "at least 3")
 
 
+def test_refuses_too_few_beads_on_a_layer_and_a_layer_out_of_range(frames, tmp_path, capsys):
+    walls = [dict(e, on_layer_mm=2.0) for e in _entries(2)]
+    ref = _reference(frames, "walls.yaml", _entries() + walls)
+    _refused(capsys, ref, tmp_path / "CAL.yaml", "2 bead(s) on a layer", "at least 3, or none")
+    beads = _entries()
+    beads[3]["on_layer_mm"] = 0.1
+    ref = _reference(frames, "layer.yaml", beads)
+    _refused(capsys, ref, tmp_path / "CAL.yaml", "beads[3].on_layer_mm", "from 0.2 to 500")
+    ref = _reference(frames, "all-walls.yaml", [dict(e, on_layer_mm=2.0) for e in _entries()])
+    _refused(capsys, ref, tmp_path / "CAL.yaml", "0 reference bead(s) on the plate")
+
+
 def test_refuses_a_frame_that_measures_nothing(frames, tmp_path, capsys):
     beads = _entries()
     beads[2]["frame"] = "ref/blank.npz"

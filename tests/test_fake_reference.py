@@ -65,3 +65,33 @@ def test_the_shipped_calibration_is_what_the_procedure_gives(tmp_path, capsys):
         for term, value in want["sensor"][q].items():
             assert made["sensor"][q][term] == pytest.approx(value, abs=2e-4), (q, term)
     assert made["sensor"]["smear_px"] == want["sensor"]["smear_px"]
+
+
+def test_two_layer_walls_choose_the_cameras_smear(tmp_path, capsys):
+    """With walls among the reference beads the calibration chooses profiler.sensor.smear_px
+    on them: configured at 0.5 px, the model camera's walls (its edge blur reaches ~2 px
+    beside the drop to the plate) choose 2.5 px, where they read within 0.1 mm; the plate
+    beads alone fit the terms, as without walls."""
+    ref = tmp_path / "ref"
+    assert main(["fake", "reference-beads", "--out", str(ref), "--count", "4", "--walls", "3"]) == 0
+    entries = yaml.safe_load((ref / "REFERENCE.yaml").read_text())["beads"]
+    walls = [e for e in entries if "on_layer_mm" in e]
+    assert len(walls) == 3 and all("area_mm2" not in e and e["on_layer_mm"] > 1.0 for e in walls)
+    cal, plate_only = tmp_path / "cal.yaml", tmp_path / "plate.yaml"
+    assert main(["calibrate", "beads", str(ref / "REFERENCE.yaml"), "--out", str(cal),
+                 "--set", "profiler.sensor.smear_px=0.5"]) == 0
+    printed = capsys.readouterr().out
+    assert "profiler.sensor.smear_px = 2.5 (the least RMS)" in printed
+    rms = {float(k): float(v) for k, v in
+           (part.split(" px ") for part in printed.split("at each smear: ")[1].split("\n")[0]
+            .split(", "))}
+    assert rms[2.5] < 0.1 < rms[0.5]
+    made = yaml.safe_load(cal.read_text())["profiler"]["sensor"]
+    assert made["smear_px"] == 2.5
+    (ref / "PLATE.yaml").write_text(yaml.safe_dump({"beads": entries[:4]}))
+    assert main(["calibrate", "beads", str(ref / "PLATE.yaml"), "--out", str(plate_only),
+                 "--set", "profiler.sensor.smear_px=0.5"]) == 0
+    assert "0.5 as configured" in capsys.readouterr().out
+    alone = yaml.safe_load(plate_only.read_text())["profiler"]["sensor"]
+    assert alone["smear_px"] == 0.5
+    assert alone["width"] == made["width"] and alone["height"] == made["height"]

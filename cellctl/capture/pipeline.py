@@ -257,8 +257,7 @@ class CapturePipeline:
         self._base_step = self._step_below(cap, top)
         if top is None:
             return g, 0.0
-        origin = np.array([g.origin[0], g.origin[1], top / 1000.0])
-        return SliceGeometry(origin, g.along, g.across, g.half_along_m, g.half_across_m), 0.0
+        return g.standing_on(top), 0.0
 
     def _step_below(self, cap: Capture, top: float | None) -> float | None:
         """How much the layer below's top changes within a slice's length of the mark: a

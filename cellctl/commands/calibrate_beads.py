@@ -96,4 +96,26 @@ def _report(reference: str | Path, best: Fit, tried: list, terms: tuple[str, ...
     else:
         print("  area: follows the width and height (no reference areas: give area_mm2, "
               "weighed, to correct it too)")
+    _report_walls(best)
     return rms
+
+
+def _report_walls(best: Fit) -> None:
+    """The beads on a layer: the smear they chose, and their width through the fit."""
+    if not best.walls:
+        print(f"  profiler.sensor.smear_px: {best.sensor.smear_px:g} as configured (no bead "
+              "on a layer: give on_layer_mm on a few two-layer walls to choose it)")
+        return
+    tried = ", ".join(f"{k:g} px {v:.3f}" for k, v in best.smear_rms_mm.items())
+    print(f"  beads on a layer: width RMS through the fit at each smear: {tried}")
+    print(f"  profiler.sensor.smear_px = {best.sensor.smear_px:g} (the least RMS)")
+    before = residuals(best.walls_before, best.sensor)[:, 0]
+    after = residuals(best.walls, best.sensor)[:, 0]
+    print(f"  {'frame (on a layer)':40} {'width':>7} {'on':>7}  {'width before':>12} {'after':>7}")
+    for b, r0, r1 in zip(best.walls, before, after, strict=True):
+        name = str(b.ref.frame)
+        name = name if len(name) <= 40 else "..." + name[-37:]
+        print(f"  {name:40} {b.ref.width_mm:7.2f} {b.ref.on_layer_mm:7.2f}  {r0:+12.3f} "
+              f"{r1:+7.3f}")
+    print(f"  {'RMS':40} {'':7} {'':7}  {np.sqrt(np.mean(before ** 2)):12.3f} "
+          f"{np.sqrt(np.mean(after ** 2)):7.3f}")

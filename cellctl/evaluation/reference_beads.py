@@ -2,8 +2,10 @@
 
 A cell engineer calibrates the profiler by printing a few single beads on the bare plate,
 taking a frame of each from the print pose, and measuring each with calipers (issue 13, item
-3). In the simulated cell the same is done here: straight beads of the cell's material (the
-process simulator lays parabolic sections: cellctl.physics.process), painted on a flat plate,
+3); and a few two-layer single-bead walls, whose top bead, measured the same way, tells how
+the camera reads a later layer's flank beside the drop to the plate (`reference_walls`). In
+the simulated cell the same is done here: straight beads of the cell's material (the process
+simulator lays parabolic sections: cellctl.physics.process), painted on a flat plate,
 seen by the fake camera the configuration describes (`camera.fake.sensor`: the sensor model
 or the stereo pair, at the configured mount) with the tool at the job's layer height, and
 "measured" as calipers would: the width and crest height the bead was painted with, and its
@@ -46,6 +48,12 @@ class ReferenceCase:
     width_mm: float
     height_mm: float
     seed: int  # its patch of the plate (the stereo texture) and the frame's noise
+    below: tuple[float, float] | None = None  # (width, height) of the bead it stands on
+
+    @property
+    def on_layer_mm(self) -> float | None:
+        """The top of the layer it stands on, above the plate (None: on the plate)."""
+        return None if self.below is None else self.below[1]
 
     @property
     def area_mm2(self) -> float:
@@ -65,10 +73,25 @@ def reference_beads(count: int = 12, seed: int = 7) -> list[ReferenceCase]:
     return out
 
 
+def reference_walls(count: int = 6, seed: int = 8) -> list[ReferenceCase]:
+    """`count` two-layer single-bead walls, the top bead the reference: what a cell engineer
+    prints so that the calibration can choose the camera's smear on a later layer's flank
+    (bead_calibration.py). The lower bead is laid as the cell lays layer 0, a little narrower
+    than the top one, so the plate shows beside it as it does between a wall's beads."""
+    gen = np.random.default_rng(seed)
+    out = []
+    for top in reference_beads(count, seed):
+        lower = round(top.width_mm * float(gen.uniform(0.9, 1.0)), 2)
+        out.append(ReferenceCase(top.width_mm, top.height_mm, top.seed,
+                                 (lower, round(lower / 3.0, 2))))
+    return out
+
+
 def render_reference(camera: CameraSection, bead: ReferenceCase,
                      sensor: FrameSensor | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-    """(depth uint16, T_world_camera, depth scale) of one bead laid along world y, the tool
-    above its middle at the print height, pointing down, as the cell's camera sees it.
+    """(depth uint16, T_world_camera, depth scale) of one bead laid along world y (on the
+    bead below it, for a wall), the tool above its middle at the print height, pointing down,
+    as the cell's camera sees it.
     `sensor`: the camera's frame sensor, made once for many beads (a stereo pair's texture
     and matcher take a while to build)."""
     rng = np.random.default_rng(bead.seed)
@@ -76,8 +99,12 @@ def render_reference(camera: CameraSection, bead: ReferenceCase,
     reach = footprint_margin_mm(camera)
     hm = HeightMap.empty((x0 - reach, x0 + reach), (y0 - reach, y0 + reach), RASTER_MM)
     path = np.array([[x0, y0 - reach], [x0, y0 + reach]])
-    deposit_bead(hm, path, 0.0, 2.0 * reach, 0.0, bead.width_mm, bead.height_mm, SHAPE)
-    T = CameraMount(camera).uncorrected(np.array([x0, y0, STAND_OFF_MM]), TOOL_DOWN)
+    base = 0.0
+    if bead.below is not None:
+        deposit_bead(hm, path, 0.0, 2.0 * reach, 0.0, bead.below[0], bead.below[1], SHAPE)
+        base = bead.below[1]
+    deposit_bead(hm, path, 0.0, 2.0 * reach, base, bead.width_mm, bead.height_mm, SHAPE)
+    T = CameraMount(camera).uncorrected(np.array([x0, y0, base + STAND_OFF_MM]), TOOL_DOWN)
     sensor = sensor or frame_sensor_for(camera)
     return sensor.frame(hm, T, rng), T, sensor.depth_scale_m
 
@@ -95,8 +122,12 @@ def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: 
         name = f"bead{i:02d}.npz"
         write_frame_npz(out / name, depth, K, T, depth_scale=scale,
                         travel_dir=np.array([0.0, 1.0]))
-        entries.append({"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm,
-                        "area_mm2": round(bead.area_mm2, 3)})
+        entry = {"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm}
+        if bead.below is None:  # a wall's top bead cannot be weighed alone
+            entry["area_mm2"] = round(bead.area_mm2, 3)
+        else:
+            entry["on_layer_mm"] = bead.on_layer_mm
+        entries.append(entry)
     path = out / "REFERENCE.yaml"
     header = (f"# reference beads through the simulated cell's camera ({camera.model}, "
               f"camera.fake.sensor: {camera.fake.sensor}); width and height as laid\n")

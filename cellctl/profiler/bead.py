@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cellctl.profiler.frame import profile_frame
+from cellctl.profiler.frame import profile_frame, slice_geometry
 from cellctl.profiler.learner import ShapeLearner
 from cellctl.profiler.params import ProfilerParams
 from cellctl.profiler.result import SliceProfile
@@ -15,17 +15,29 @@ from cellctl.profiler.slice import fixed_shape
 
 
 def measure_bead(frames: list, params: ProfilerParams, correction: np.ndarray,
-                 neighbour_mm: float | None = None) -> list[SliceProfile]:
+                 neighbour_mm: float | None = None,
+                 on_layer_mm: float | None = None) -> list[SliceProfile]:
     """One bead's frames (cellctl.inputs.DepthFrame) in order, as `cellctl profile` measures
     them: a first pass learns the shape, a second measures (each frame warm-started from the
-    one before)."""
+    one before). `on_layer_mm`: the bead stands on a layer whose top is that high above the
+    plate, and is measured as the daemon measures a later layer's bead (capture/pipeline.py):
+    the slice's base lifted to that top, the substrate held there, the smear guard on."""
     shape = fixed_shape(params)
 
     def measure(frame, shape_, previous):
-        return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
-                             travel_dir=frame.travel_dir, roi=frame.roi,
-                             plane_correction=correction, shape=shape_, previous=previous,
-                             neighbour_hint_mm=neighbour_mm)
+        if on_layer_mm is None:
+            return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
+                                 travel_dir=frame.travel_dir, roi=frame.roi,
+                                 plane_correction=correction, shape=shape_, previous=previous,
+                                 neighbour_hint_mm=neighbour_mm)
+        T = np.asarray(correction, dtype=np.float64) @ frame.T_world_camera
+        g = slice_geometry(T, travel_dir=frame.travel_dir, roi=frame.roi,
+                           span_mm=params.span_mm, slice_mm=params.slice_mm)
+        return profile_frame(frame.depth_m, frame.K, T, params, travel_dir=frame.travel_dir,
+                             roi=frame.roi,
+                             geometry=None if isinstance(g, str) else g.standing_on(on_layer_mm),
+                             shape=shape_, previous=previous, neighbour_hint_mm=neighbour_mm,
+                             substrate_z_mm=0.0)
 
     if shape is None and params.method == "fit":
         learner = ShapeLearner(window=max(len(frames), 1))

@@ -72,6 +72,13 @@ class SliceGeometry:
     def up(self) -> np.ndarray:
         return np.array([0.0, 0.0, 1.0])
 
+    def standing_on(self, top_mm: float) -> SliceGeometry:
+        """The same slice on a layer whose top is `top_mm` above the plate: a later layer's
+        bead stands there (capture/pipeline.py, profiler/bead.py)."""
+        origin = np.array([self.origin[0], self.origin[1], top_mm / 1000.0])
+        return SliceGeometry(origin, self.along, self.across, self.half_along_m,
+                             self.half_across_m)
+
     @property
     def y_mm(self) -> float:
         """The slice centre's world coordinate along travel, in mm (the slice's y position)."""
