@@ -393,3 +393,45 @@ def test_cellctl_opcua_user_writes_a_hash_and_refuses_a_short_password(tmp_path)
     short = subprocess.run(cmd, input="short\n", capture_output=True, text=True, timeout=60)
     assert short.returncode == 2 and "at least 8 characters; nothing written" in short.stderr
     assert check_password("long-enough-pw", read_users(users)["maint"])  # still the old one
+
+
+async def test_a_camera_that_fails_for_good_puts_the_machine_out_of_service() -> None:
+    """CAMERA_FAILED: the daemon measures no more, and the plant sees OutOfService (before
+    any robot is on the link: a cell that cannot measure is out of service either way), and
+    the fault as an event."""
+    from cellctl.link.motion import plan_job
+    from cellctl.physics.scene import TrajectoryScene
+    from cellctl.service.daemon import CellDaemon
+    from cellctl.sim.scenarios import cell_job
+    from devices.camera import CameraError
+    from devices.fake_camera import FakeDepthCamera, footprint_margin_mm
+
+    class DyingCamera(FakeDepthCamera):
+        def read(self, timeout_s: float):
+            raise CameraError("usb: the device went away")
+
+    s = settings("logging.level=error", "camera.fps=10")
+    traj = plan_job(cell_job())
+    scene = TrajectoryScene(traj, raster_mm=0.5, margin_mm=footprint_margin_mm(s.camera))
+    t0 = float(traj.t[0])
+    daemon = CellDaemon(s, camera=DyingCamera(s.camera, scene, lambda _now: t0), actuator=None,
+                        store=None, robot_port=0)
+    await daemon.start()
+    stop = asyncio.Event()
+    async with Client(s.opcua.endpoint) as client:
+        machine, ns, mns, di = await machine_of(client)
+        current = await machine.get_child([f"{di}:MachineryBuildingBlocks",
+                                           f"{mns}:MachineryItemState", "0:CurrentState"])
+        etype = await client.nodes.base_event_type.get_child([f"{ns}:CellFaultEventType"])
+        seen = Seen()
+        sub = await client.create_subscription(100, seen)
+        await sub.subscribe_data_change([current])
+        await sub.subscribe_events(machine, etype)
+        running = asyncio.create_task(daemon.run(stop))
+        await until(lambda: seen.values("CurrentState")[-1:] == ["OutOfService"],
+                    "OutOfService")
+        await until(lambda: any(e.FaultCode == "CAMERA_FAILED" for e in seen.events),
+                    "the CAMERA_FAILED event")
+        stop.set()
+        await running
+        await daemon.shutdown()
