@@ -11,7 +11,7 @@ to the plate the profiler leaves out. No plate bead shows it, and it is the came
 sensor model reads walls best at 2.5 px, the stereo pair at 1.5 (docs/profiler.md). The walls
 do not enter the terms' fit: their reading is offset from a plate bead's by an amount that
 depends on what stands beside them, so a term fitted on lone walls over-corrects a wall of
-many beads (session 14 measured it).
+many beads (measured: docs/profiler.md, "The smear is the camera's").
 """
 
 from __future__ import annotations
@@ -279,12 +279,11 @@ def calibrate(refs: list[ReferenceBead], params: ProfilerParams, plane_correctio
     order = [params.shape] + [s for s in shapes if s != params.shape]
     plate = [r for r in refs if r.on_layer_mm is None]
     walls = [r for r in refs if r.on_layer_mm is not None]
-    configured = SensorParams(smear_px=params.sensor.smear_px)
     for shape in order:
         p = params.model_copy(update={"shape": shape})
         try:
             beads = [measure_reference(r, p, plane_correction) for r in plate]
-            sensor = fit(beads, terms).model_copy(update={"smear_px": configured.smear_px})
+            sensor = fit(beads, terms).model_copy(update={"smear_px": params.sensor.smear_px})
             tried.append(Fit(shape, beads, sensor))
         except CalibrationError as exc:
             if shape == params.shape:
