@@ -142,7 +142,6 @@ class OpcUaServer:
         self.cell_name = cell_name
         self.software = software or _package_version()
         self.counters = OpcUaCounters()
-        self.endpoint_url = cfg.endpoint
         self._view: tuple[dict[str, Any], datetime] | None = None
         self._faults: deque[Fault] = deque(maxlen=FAULTS_KEPT)
         self._lock = threading.Lock()
@@ -155,6 +154,10 @@ class OpcUaServer:
         self._shown: dict[str, Any] = {}
         self._nodes: dict[str, ua.NodeId] = {}
         self._server: Server | None = None
+
+    @property
+    def endpoint_url(self) -> str:
+        return self.cfg.endpoint
 
     # --- what the daemon hands over (never blocks) ------------------------------------------
 

@@ -25,19 +25,16 @@ def measure_bead(frames: list, params: ProfilerParams, correction: np.ndarray,
     shape = fixed_shape(params)
 
     def measure(frame, shape_, previous):
-        if on_layer_mm is None:
-            return profile_frame(frame.depth_m, frame.K, frame.T_world_camera, params,
-                                 travel_dir=frame.travel_dir, roi=frame.roi,
-                                 plane_correction=correction, shape=shape_, previous=previous,
-                                 neighbour_hint_mm=neighbour_mm)
-        T = np.asarray(correction, dtype=np.float64) @ frame.T_world_camera
-        g = slice_geometry(T, travel_dir=frame.travel_dir, roi=frame.roi,
-                           span_mm=params.span_mm, slice_mm=params.slice_mm)
+        T, corr, geometry = frame.T_world_camera, correction, None
+        if on_layer_mm is not None:  # the geometry lifted: the correction applied to T here
+            T, corr = np.asarray(correction, dtype=np.float64) @ T, None
+            g = slice_geometry(T, travel_dir=frame.travel_dir, roi=frame.roi,
+                               span_mm=params.span_mm, slice_mm=params.slice_mm)
+            geometry = None if isinstance(g, str) else g.standing_on(on_layer_mm)
         return profile_frame(frame.depth_m, frame.K, T, params, travel_dir=frame.travel_dir,
-                             roi=frame.roi,
-                             geometry=None if isinstance(g, str) else g.standing_on(on_layer_mm),
+                             roi=frame.roi, plane_correction=corr, geometry=geometry,
                              shape=shape_, previous=previous, neighbour_hint_mm=neighbour_mm,
-                             substrate_z_mm=0.0)
+                             substrate_z_mm=None if on_layer_mm is None else 0.0)
 
     if shape is None and params.method == "fit":
         learner = ShapeLearner(window=max(len(frames), 1))
