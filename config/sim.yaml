@@ -174,6 +174,11 @@ asbuilt:
   extent_mm: 500.0        # the grid's side, centred where the job began
   stride: 1               # every pixel: 2 aliases on a 0.5 mm grid
   average_frames: 20      # a cell averages its last looks; a bead laid on it replaces the old
+  edge_slope: 2.0         # a pixel this x its footprint off both neighbours hangs across a drop
+  edge_weight: 0.05       # ... and weighs this (the camera blurs depth across the drop)
+  still_mm: 0.3           # a camera moved less than this (and turned less than still_deg)
+  still_deg: 0.5          # since the last frame that did sends the same view ...
+  still_weight: 0.1       # ... and its frame weighs this (the robot waiting at a bead's end)
   margin_mm: 15.0         # fused within this of the paths laid so far
   tolerance_mm: 0.3       # as built minus planned beyond this: out of tolerance
   design_job: null        # the part as designed (default: control.plan_job)

@@ -8,7 +8,7 @@ import pytest
 
 from cellctl.asbuilt import worker as worker_module
 from cellctl.asbuilt.deviation import LayerDeviation, deviation
-from cellctl.asbuilt.fusion import HeightFusion, image_box
+from cellctl.asbuilt.fusion import HeightFusion, depth_jumps, image_box
 from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.plan import planned_surfaces, surface_on
 from cellctl.asbuilt.truth import map_vs_truth, truth_layers
@@ -107,6 +107,109 @@ def test_frames_of_the_next_layer_build_its_own_map():
     maps = f.layers()
     assert set(maps) == {0, 1}
     assert maps[0].count.max() == len(frames) and maps[1].count.max() == 2  # looks, per layer
+
+
+def _plate_view(z_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Exact depth (metres) of a flat plate at z_mm, the tool 2 mm above the origin."""
+    plate = HeightMap.empty((-40, 40), (-40, 40), 0.1)
+    plate.heights_mm[:] = z_mm
+    T = MOUNT.uncorrected(np.array([0.0, 0.0, 2.0]), TOOL_DOWN)
+    return HeightMapRenderer(K, 848, 480).render(plate, T).copy(), T
+
+
+def test_a_pixel_hanging_between_its_neighbours_is_marked_and_a_cliff_a_slope_or_a_hole_not():
+    slope = 2.0 / K[0, 0]  # 0.54 mm at 120 mm
+    z = np.full((5, 9), 0.120)
+    z[:, 5:] += 0.002  # a sharp 2 mm cliff between columns 4 and 5: both sides real
+    assert not depth_jumps(z, slope).any()
+    z[:, 5] = 0.121  # column 5 now hangs halfway down it (a blur across the drop)
+    marked = depth_jumps(z, slope)
+    assert marked[:, 5].all() and marked.sum() == 5
+    z[2, 5] = 0.0  # a hole: no depth, nothing to mark
+    z[2, 4] = 0.0  # and a pixel beside a hole has one neighbour on that row: kept
+    assert not depth_jumps(z, slope)[2].any()
+    spike = np.full((5, 9), 0.120)
+    spike[2, 3] -= 0.001  # one pixel 1 mm off both ways
+    assert depth_jumps(spike, slope).sum() == 1
+    gentle = 0.120 + 0.0004 * np.arange(9)[None, :].repeat(5, 0)  # 0.4 mm per pixel
+    assert not depth_jumps(gentle, slope).any()
+
+
+def test_points_hanging_off_their_neighbours_weigh_a_twentieth_and_a_cell_only_they_see_keeps_them():
+    """A streak of pixels 1 mm off a flat plate, each between two neighbours on the plate, pulls
+    the cells it lands in by 2/3 mm when every pixel weighs 1; weighed edge_weight, by under
+    0.1 mm. Where every pixel hangs so, the map still has every cell the unweighted one
+    has."""
+    depth, T = _plate_view()
+    streak = depth.copy()
+    streak[:, 420] -= 0.001  # one image column, 1 mm nearer the camera
+    maps = {}
+    for slope in (None, 2.0):
+        f = HeightFusion((0.0, 0.0), extent_mm=40.0, edge_slope=slope)
+        f.add(streak, None, K, T, 0, roi_mm=(-10, 10, -10, 10, -5, 5))
+        maps[slope] = f.layers()[0]
+    worst = {k: float(np.nanmax(np.abs(g.height))) for k, g in maps.items()}
+    assert worst[None] > 0.5 and worst[2.0] < 0.1  # 0.67 and 0.09 mm: a cell of 2 in 3 such
+    checker = depth.copy()
+    checker[::2, ::2] -= 0.001  # every pixel 1 mm off its row's and column's neighbours
+    checker[1::2, 1::2] -= 0.001
+    seen = {}
+    for slope in (None, 2.0):
+        f = HeightFusion((0.0, 0.0), extent_mm=40.0, edge_slope=slope)
+        f.add(checker, None, K, T, 0, roi_mm=(-10, 10, -10, 10, -5, 5))
+        seen[slope] = f.layers()[0].count > 0
+    assert np.array_equal(seen[None], seen[2.0]) and seen[2.0].sum() > 1000
+
+
+def test_a_flank_beside_a_drop_seen_from_the_side_through_the_model_camera_reads_true():
+    """Three beads on two layers, the camera over the middle one's start (x 7, y 0): it sees
+    the last bead's outer flank (x 16.5, y 10-20) from the side, and the model camera's blur
+    across the drop beyond that flank's foot hangs points between flank and floor. With them
+    at full weight the flank reads 0.37 mm low; weighed edge_weight, within 0.1 mm."""
+    from devices.fake_sensor import fake_intrinsics, frame_sensor_for
+
+    camera = load_settings(None, []).camera
+    sensor, Kc = frame_sensor_for(camera), fake_intrinsics(camera)
+    hm = HeightMap.empty((-60, 80), (-60, 110), 0.1)
+    for layer in range(2):
+        for k in range(3):
+            deposit_bead(hm, np.array([[7.0 * k, 0.0], [7.0 * k, 50.0]]), 0, 50, 2.0 * layer,
+                         6.0, 2.0, "parabolic")
+    T = MOUNT.uncorrected(np.array([7.0, 0.0, 4.0]), TOOL_DOWN)
+    frames = [sensor.frame(hm, T, np.random.default_rng(k)) for k in range(10)]
+    err = {}
+    for slope in (None, 2.0):
+        f = HeightFusion((7.0, 25.0), extent_mm=80.0, edge_slope=slope)
+        for d in frames:
+            f.add(d, sensor.depth_scale_m, Kc, T, 1, roi_mm=(-10, 24, 0, 50, -5, 15))
+        g = f.layers()[1]
+        truth = surface_on(g, hm.z_at)[0]
+        xs, ys = g.centres()
+        j, rows = int(np.argmin(abs(xs - 16.5))), (ys > 10) & (ys < 20)
+        err[slope] = float(np.mean(g.height[rows, j] - truth[rows, j]))
+    assert err[None] < -0.25 and abs(err[2.0]) < 0.1
+
+
+def test_a_camera_that_waits_counts_a_tenth_a_frame_and_still_sees_a_bead_laid_under_it():
+    """The same view sent again and again (the robot waiting) moves the average a tenth as
+    fast as new views would: 20 frames of a view 0.2 mm off. A bead laid under a waiting
+    camera still starts the cell again at its first look."""
+    moving, T = _plate_view()
+    off = moving + 0.0002  # this view reads the plate 0.2 mm low
+    moved_by = {}
+    for weight in (1.0, 0.1):
+        f = HeightFusion((0.0, 0.0), extent_mm=40.0, still_weight=weight)
+        for k in range(20):  # views from a moving camera, 1 mm apart
+            step = T.copy()
+            step[0, 3] += 0.001 * k
+            f.add(moving, None, K, step, 0, roi_mm=(-5, 5, -5, 5, -5, 5))
+        for _ in range(20):  # then the camera stops, at the last view
+            f.add(off, None, K, step, 0, roi_mm=(-5, 5, -5, 5, -5, 5))
+        moved_by[weight] = -float(np.nanmedian(f.layers()[0].height))
+    assert moved_by[1.0] > 0.1 and moved_by[0.1] < moved_by[1.0] / 5
+    bead, _ = _plate_view(2.0)
+    f.add(bead, None, K, step, 0, roi_mm=(-5, 5, -5, 5, -5, 5))  # still, 2 mm higher
+    assert np.nanmedian(f.layers()[0].height) == pytest.approx(2.0, abs=0.02)
 
 
 def test_the_planned_surface_is_the_beads_on_their_layer_and_nan_on_the_bare_plate():

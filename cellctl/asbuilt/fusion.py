@@ -9,6 +9,21 @@ once it has that many), and a look `rise_mm` above that mean starts it again: a 
 the cell replaces the surface below at the first look, and the layer's map ends as the average
 of its last looks.
 
+Why a pixel hanging off its neighbours counts for little (`edge_weight`): a camera blurs
+depth across a drop (a bead's edge over the plate, an end cap over the layer below), and those
+pixels' points hang in the air between the top and the floor; binned, they pull the cell beside
+the drop toward the floor, or the floor toward the top. A pixel whose depth differs from both
+its neighbours of a row or of a column by more than `edge_slope` x its footprint is weighed
+`edge_weight`. The top and the foot of a sharp cliff each have a near neighbour, and keep
+their weight. Not left out: a cell only such pixels see (an end cap's rim seen once) still
+gets their mean, so nothing planned goes unseen.
+
+Why a frame from a camera that has not moved counts a tenth (`still_weight`): the robot waits
+at a bead's end, between layers and at the job's end, and a camera at 90 fps then sends the
+same view hundreds of times. Each look would count as new, and the average would end as that
+one view's, with its one-sided errors at every edge (46 % of the simulated cell's frames:
+session 15). Still frames are not left out: the scene may change under a camera that waits.
+
 Frames while layer n is laid build layer n's map; cells never seen during it stay unseen
 (NaN, count 0). The grid is the job's frame (the poses' work object) around where the job
 began: `asbuilt.extent_mm` square, `asbuilt.cell_mm` cells. Pure numpy; a few milliseconds a
@@ -28,7 +43,10 @@ class HeightFusion:
 
     def __init__(self, centre_xy_mm: tuple[float, float], *, cell_mm: float = 0.5,
                  extent_mm: float = 500.0, stride: int = 1, average_frames: int = 20,
-                 z_range_mm: tuple[float, float] = (-20.0, 500.0), rise_mm: float = 0.5) -> None:
+                 z_range_mm: tuple[float, float] = (-20.0, 500.0), rise_mm: float = 0.5,
+                 edge_slope: float | None = 2.0, edge_weight: float = 0.05,
+                 still_mm: float = 0.3, still_deg: float = 0.5, still_weight: float = 0.1
+                 ) -> None:
         n = int(np.ceil(extent_mm / cell_mm))
         self.cell_mm = float(cell_mm)
         self.x0_mm = float(centre_xy_mm[0]) - 0.5 * n * cell_mm
@@ -38,12 +56,17 @@ class HeightFusion:
         self.average_frames = int(average_frames)
         self.z_range_mm = z_range_mm
         self.rise_mm = float(rise_mm)
+        self.edge_slope = None if edge_slope is None else float(edge_slope)
+        self.edge_weight = float(edge_weight)
+        self.still_mm, self.still_deg = float(still_mm), float(still_deg)
+        self.still_weight = float(still_weight)
+        self._last_view: np.ndarray | None = None  # T_world_camera of the last frame that moved
         self.frames = 0
         self._done: dict[int, LayerGrid] = {}
         self._layer: int | None = None
         self._mean = np.full((n, n), np.nan)
         self._count = np.zeros((n, n), np.int64)
-        self._looks = np.zeros((n, n), np.int64)  # looks since the cell's average (re)started
+        self._weight = np.zeros((n, n))  # the looks' weight since the cell's average (re)started
         self._rays: tuple[tuple[int, ...], np.ndarray, np.ndarray] | None = None
 
     def _ray_slopes(self, shape: tuple[int, int], K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,6 +93,7 @@ class HeightFusion:
             self._layer = layer
         s = self.stride
         T = np.asarray(T_world_camera, dtype=np.float64)
+        view = self._view_weight(T)
         shape = frame_shape or depth.shape
         r0, c0 = crop_at
         rows, cols = slice(r0, r0 + depth.shape[0]), slice(c0, c0 + depth.shape[1])
@@ -90,6 +114,10 @@ class HeightFusion:
         z = d[valid].astype(np.float64) * (depth_scale_m or 1.0)
         if z.size == 0:
             return 0
+        weight = np.ones(z.size)
+        if self.edge_slope is not None:  # a pixel's footprint: depth x stride / focal length
+            at_jump = depth_jumps(np.where(valid, d, 0), self.edge_slope * s / float(K[0, 0]))
+            weight[at_jump[valid]] = self.edge_weight
         cam = np.stack([xr[valid] * z, yr[valid] * z, z])  # (3, N) metres
         world = (T[:3, :3] @ cam + T[:3, 3:4]) * 1000.0
         j = np.floor((world[0] - self.x0_mm) / self.cell_mm + 0.5).astype(np.int64)
@@ -99,31 +127,48 @@ class HeightFusion:
                 & (zw > self.z_range_mm[0]) & (zw < self.z_range_mm[1]))
         if not keep.any():
             return 0
-        i, j, zw = i[keep], j[keep], zw[keep]
+        i, j, zw, weight = i[keep], j[keep], zw[keep], weight[keep]
         i0, j0 = int(i.min()), int(j.min())
         h, w = int(i.max()) - i0 + 1, int(j.max()) - j0 + 1
         local = (i - i0) * w + (j - j0)
         counts = np.bincount(local, minlength=h * w).reshape(h, w)
-        sums = np.bincount(local, weights=zw, minlength=h * w).reshape(h, w)
-        seen = counts > 0
-        look = np.divide(sums, counts, out=np.zeros_like(sums), where=seen)
+        weights = np.bincount(local, weights=weight, minlength=h * w).reshape(h, w)
+        sums = np.bincount(local, weights=zw * weight, minlength=h * w).reshape(h, w)
+        seen = (weights > 0) if view > 0 else np.zeros(weights.shape, bool)  # weight 0: unseen
+        look = np.divide(sums, weights, out=np.zeros_like(sums), where=seen)
+        # a look counts as much as its pixels are trusted (1 when none hangs off its
+        # neighbours) and as its view is new
+        trust = np.divide(weights, counts, out=np.zeros_like(sums), where=seen) * view
         mean = self._mean[i0:i0 + h, j0:j0 + w]
         count = self._count[i0:i0 + h, j0:j0 + w]
-        looks = self._looks[i0:i0 + h, j0:j0 + w]
+        so_far = self._weight[i0:i0 + h, j0:j0 + w]
         # a look this far above the cell's mean is material laid since: the average starts
         # again from it (printing only adds; a camera that sees the cell seldom, a stereo
         # pair at a few frames a second, would otherwise keep the surface below for many)
-        risen = seen & (looks > 0) & (look > mean + self.rise_mm)
-        looks[risen] = 0
-        n = np.minimum(looks + 1, self.average_frames)
-        first = seen & (looks == 0)
+        risen = seen & (so_far > 0) & (look > mean + self.rise_mm)
+        so_far[risen] = 0
+        n = np.minimum(so_far + trust, self.average_frames)
+        first = seen & (so_far == 0)
         mean[first] = look[first]
         again = seen & ~first
-        mean[again] += (look[again] - mean[again]) / n[again]
-        looks[seen] += 1
+        mean[again] += (look[again] - mean[again]) * trust[again] / n[again]
+        so_far[seen] = n[seen]
         count[seen] += 1
         self.frames += 1
         return int(zw.size)
+
+    def _view_weight(self, T: np.ndarray) -> float:
+        """1 for a camera that moved `still_mm` or turned `still_deg` since the last frame
+        that did, else `still_weight`."""
+        last = self._last_view
+        if last is not None:
+            moved = 1000.0 * float(np.linalg.norm(T[:3, 3] - last[:3, 3]))
+            cos = 0.5 * (float(np.trace(last[:3, :3].T @ T[:3, :3])) - 1.0)
+            turned = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            if moved < self.still_mm and turned < self.still_deg:
+                return self.still_weight
+        self._last_view = T.copy()
+        return 1.0
 
     def _finish_layer(self) -> None:
         if self._layer is None or not (self._count > 0).any():
@@ -131,7 +176,7 @@ class HeightFusion:
         self._done[self._layer] = self._current().cropped()
         self._mean = np.full((self.n, self.n), np.nan)
         self._count = np.zeros((self.n, self.n), np.int64)
-        self._looks = np.zeros((self.n, self.n), np.int64)
+        self._weight = np.zeros((self.n, self.n))
 
     def _current(self) -> LayerGrid:
         return LayerGrid(self.x0_mm, self.y0_mm, self.cell_mm, self._mean.copy(),
@@ -143,6 +188,27 @@ class HeightFusion:
         if self._layer is not None and (self._count > 0).any():
             out[self._layer] = self._current().cropped()
         return out
+
+
+def depth_jumps(z: np.ndarray, slope_per_px: float) -> np.ndarray:
+    """The pixels whose depth differs from both neighbours of a row, or both of a column, by
+    more than `slope_per_px` x their depth: a point hanging between a top and a floor (a blur
+    or a matcher's ramp across a drop), or a spike. The top of a sharp cliff and its foot each
+    have one near neighbour, and are kept. z: 0 where there is none (a hole is no jump).
+    float32 and one difference per neighbour pair: about 1 ms for a 300 x 420 crop."""
+    z = np.asarray(z, dtype=np.float32)
+    out = np.zeros(z.shape, bool)
+    has = z > 0
+    limit = np.float32(slope_per_px) * z
+    for axis in (0, 1):
+        n = z.shape[axis]
+        a, b, before, after = ([slice(None)] * 2 for _ in range(4))
+        a[axis], b[axis] = slice(0, n - 1), slice(1, n)
+        before[axis], after[axis] = slice(0, n - 2), slice(1, n - 1)
+        a, b = tuple(a), tuple(b)
+        far = (np.abs(z[b] - z[a]) > limit[a]) & has[a] & has[b]  # pair k: pixels k, k + 1
+        out[b][tuple(before)] |= far[tuple(before)] & far[tuple(after)]  # pixel k + 1's two
+    return out
 
 
 def image_box(roi_mm: tuple[float, ...], K: np.ndarray, T: np.ndarray,

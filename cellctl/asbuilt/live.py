@@ -38,7 +38,9 @@ class LiveFusion:
         # made at the job's first bead start: in a worker process (asbuilt.worker), or here
         self.fusion: FusionWorker | HeightFusion | None = None
         self._grid = {"cell_mm": cfg.cell_mm, "extent_mm": cfg.extent_mm, "stride": cfg.stride,
-                      "average_frames": cfg.average_frames}
+                      "average_frames": cfg.average_frames, "edge_slope": cfg.edge_slope,
+                      "edge_weight": cfg.edge_weight, "still_mm": cfg.still_mm,
+                      "still_deg": cfg.still_deg, "still_weight": cfg.still_weight}
         # the worker is spawned now, with the daemon, not at the first bead: spawning takes
         # tens of milliseconds of the loop's time
         self._worker = FusionWorker(cpus=cfg.worker_cpus, **self._grid) if cfg.worker else None

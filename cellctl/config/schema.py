@@ -426,6 +426,21 @@ class AsbuiltSection(_Section):
                         "aliases on a 0.5 mm grid: benchmarks/asbuilt_map.py)")
     average_frames: int = Field(20, ge=1, le=1000, description="a cell averages its last "
                                 "this many looks (a bead laid on it replaces what was below)")
+    edge_slope: float | None = Field(2.0, gt=0.0, le=20.0, description="a pixel whose depth "
+                                     "differs from both neighbours of a row or a column by "
+                                     "more than this x its footprint hangs across a drop the "
+                                     "camera blurs, and weighs edge_weight (null: every pixel "
+                                     "weighs 1)")
+    edge_weight: float = Field(0.05, ge=0.0, le=1.0, description="the weight of a pixel that "
+                               "hangs off its neighbours (0: left out; a cell only such "
+                               "pixels see then stays unseen)")
+    still_mm: float = Field(0.3, ge=0.0, le=50.0, description="a camera that has moved less "
+                            "than this (and turned less than still_deg) since the last frame "
+                            "that did sends the same view: its frame weighs still_weight")
+    still_deg: float = Field(0.5, ge=0.0, le=30.0, description="see still_mm, degrees")
+    still_weight: float = Field(0.1, ge=0.0, le=1.0, description="the weight of a frame from "
+                                "a still camera (the robot waiting at a bead's end, between "
+                                "layers): 1 lets one view fill the average")
     margin_mm: float = Field(15.0, ge=0.0, le=500.0, description="frames are fused within "
                              "this of the paths laid so far (not the whole plate)")
     tolerance_mm: float = Field(0.3, gt=0.0, le=20.0, description="as built minus planned "
