@@ -70,14 +70,15 @@ def test_exact_frames_fuse_to_the_surface_within_a_twentieth_of_a_millimetre():
 
 def test_a_bead_laid_on_a_cell_replaces_what_was_below_within_its_looks():
     f = HeightFusion((0.0, 0.0), cell_mm=0.5, extent_mm=20.0, average_frames=5)
-    T = MOUNT.uncorrected(np.array([0.0, 0.0, 2.0]), TOOL_DOWN)
     plate = HeightMap.empty((-40, 40), (-40, 40), 0.1)
     r = HeightMapRenderer(K, 848, 480)
-    for _ in range(30):
+    views = [MOUNT.uncorrected(np.array([0.0, 0.5 * k - 14.0, 2.0]), TOOL_DOWN)
+             for k in range(55)]  # a camera moving 0.5 mm a frame
+    for T in views[:30]:
         f.add(r.render(plate, T).copy(), None, K, T, 0)
     bead = HeightMap.empty((-40, 40), (-40, 40), 0.1)
     bead.heights_mm[:] = 2.0  # the surface rose 2 mm under the whole view
-    for _ in range(25):
+    for T in views[30:]:
         f.add(r.render(bead, T).copy(), None, K, T, 0)
     g = f.layers()[0]
     assert np.nanmedian(g.height) == pytest.approx(2.0, abs=0.02)
@@ -192,8 +193,9 @@ def test_a_flank_beside_a_drop_seen_from_the_side_through_the_model_camera_reads
 
 def test_a_camera_that_waits_counts_a_tenth_a_frame_and_still_sees_a_bead_laid_under_it():
     """The same view sent again and again (the robot waiting) moves the average a tenth as
-    fast as new views would: 20 frames of a view 0.2 mm off. A bead laid under a waiting
-    camera still starts the cell again at its first look."""
+    fast as new views would: 20 frames of a view 0.2 mm off. A surface 2 mm higher seen by the
+    waiting camera does not start the cell's average again (from afar, a wall's top seen in
+    the cell beyond looks just so); the first frame after the camera moves does."""
     moving, T = _plate_view()
     off = moving + 0.0002  # this view reads the plate 0.2 mm low
     moved_by = {}
@@ -209,6 +211,9 @@ def test_a_camera_that_waits_counts_a_tenth_a_frame_and_still_sees_a_bead_laid_u
     assert moved_by[1.0] > 0.1 and moved_by[0.1] < moved_by[1.0] / 5
     bead, _ = _plate_view(2.0)
     f.add(bead, None, K, step, 0, roi_mm=(-5, 5, -5, 5, -5, 5))  # still, 2 mm higher
+    assert np.nanmedian(f.layers()[0].height) < 0.1
+    step[1, 3] += 0.001  # the camera moves on by a millimetre
+    f.add(bead, None, K, step, 0, roi_mm=(-5, 5, -5, 5, -5, 5))
     assert np.nanmedian(f.layers()[0].height) == pytest.approx(2.0, abs=0.02)
 
 

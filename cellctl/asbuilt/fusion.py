@@ -23,6 +23,10 @@ at a bead's end, between layers and at the job's end, and a camera at 90 fps the
 same view hundreds of times. Each look would count as new, and the average would end as that
 one view's, with its one-sided errors at every edge (46 % of the simulated cell's frames:
 session 15). Still frames are not left out: the scene may change under a camera that waits.
+They do not start a cell's average again (a look `rise_mm` above it): from the job's end, 50 mm
+from a layer's far end caps, the blur across each cap's far edge put points of its top in the
+cells beyond it, 2 mm above the floor there, frame after frame. A bead laid under a waiting
+camera starts the cell again at the first frame after the camera moves.
 
 Frames while layer n is laid build layer n's map; cells never seen during it stay unseen
 (NaN, count 0). The grid is the job's frame (the poses' work object) around where the job
@@ -144,8 +148,10 @@ class HeightFusion:
         so_far = self._weight[i0:i0 + h, j0:j0 + w]
         # a look this far above the cell's mean is material laid since: the average starts
         # again from it (printing only adds; a camera that sees the cell seldom, a stereo
-        # pair at a few frames a second, would otherwise keep the surface below for many)
-        risen = seen & (so_far > 0) & (look > mean + self.rise_mm)
+        # pair at a few frames a second, would otherwise keep the surface below for many).
+        # Not from a camera that waits: from afar its one view puts a wall's top in the cell
+        # beyond, again and again; what was laid under it starts the cell when it moves on
+        risen = seen & (so_far > 0) & (look > mean + self.rise_mm) & (view == 1.0)
         so_far[risen] = 0
         n = np.minimum(so_far + trust, self.average_frames)
         first = seen & (so_far == 0)

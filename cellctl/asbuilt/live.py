@@ -15,6 +15,7 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -31,16 +32,21 @@ from cellctl.link.protocol import BeadEnd, BeadStart, JobStart, LayerStart, Mess
 RECENT_POSES = 90  # a second of frames at 90 fps: ~25 mm of path at 25 mm/s
 
 
+def fusion_options(cfg: AsbuiltSection) -> dict[str, Any]:
+    """HeightFusion's keyword arguments from the `asbuilt` settings."""
+    return {"cell_mm": cfg.cell_mm, "extent_mm": cfg.extent_mm, "stride": cfg.stride,
+            "average_frames": cfg.average_frames, "edge_slope": cfg.edge_slope,
+            "edge_weight": cfg.edge_weight, "still_mm": cfg.still_mm,
+            "still_deg": cfg.still_deg, "still_weight": cfg.still_weight}
+
+
 class LiveFusion:
     def __init__(self, cfg: AsbuiltSection, buffer: PoseBuffer) -> None:
         self.cfg = cfg
         self.buffer = buffer
         # made at the job's first bead start: in a worker process (asbuilt.worker), or here
         self.fusion: FusionWorker | HeightFusion | None = None
-        self._grid = {"cell_mm": cfg.cell_mm, "extent_mm": cfg.extent_mm, "stride": cfg.stride,
-                      "average_frames": cfg.average_frames, "edge_slope": cfg.edge_slope,
-                      "edge_weight": cfg.edge_weight, "still_mm": cfg.still_mm,
-                      "still_deg": cfg.still_deg, "still_weight": cfg.still_weight}
+        self._grid = fusion_options(cfg)
         # the worker is spawned now, with the daemon, not at the first bead: spawning takes
         # tens of milliseconds of the loop's time
         self._worker = FusionWorker(cpus=cfg.worker_cpus, **self._grid) if cfg.worker else None
