@@ -20,13 +20,14 @@ gets their mean, so nothing planned goes unseen.
 
 Why a frame from a camera that has not moved counts a tenth (`still_weight`): the robot waits
 at a bead's end, between layers and at the job's end, and a camera at 90 fps then sends the
-same view hundreds of times. Each look would count as new, and the average would end as that
-one view's, with its one-sided errors at every edge (46 % of the simulated cell's frames:
-session 15). Still frames are not left out: the scene may change under a camera that waits.
-They do not start a cell's average again (a look `rise_mm` above it): from the job's end, 50 mm
-from a layer's far end caps, the blur across each cap's far edge put points of its top in the
-cells beyond it, 2 mm above the floor there, frame after frame. A bead laid under a waiting
-camera starts the cell again at the first frame after the camera moves.
+same view hundreds of times (in the simulated cell, 46 % of the frames come from a camera
+standing still). Each look would count as new, and the average would end as that one view's,
+with its one-sided errors at every edge. Still frames are not left out: the scene may change
+under a camera that waits. They do not start a cell's average again (a look `rise_mm` above
+it): from the job's end, 50 mm from a layer's far end caps, the blur across each cap's far
+edge put points of its top in the cells beyond it, 2 mm above the floor there, frame after
+frame. A bead laid under a waiting camera starts the cell again at the first frame after the
+camera moves.
 
 Frames while layer n is laid build layer n's map; cells never seen during it stay unseen
 (NaN, count 0). The grid is the job's frame (the poses' work object) around where the job
