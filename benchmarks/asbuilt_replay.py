@@ -111,17 +111,19 @@ def replay(out: Path, variants: list[str]) -> int:
             f.add(crop, scale, K, T, layer, roi, crop_at=at, frame_shape=shape)
     truth = {int(p.stem.split("-")[1]): LayerGrid.load(p)
              for p in sorted((out / "truth").glob("layer-*.npz"))}
+    planned = {int(p.stem.split("-")[1]): LayerGrid.load(p).planned  # read once, not per variant
+               for p in (out / "maps").glob("layer-*.npz")}
     runs = {}
     for v, f in fusions.items():
-        runs[v or "(defaults)"] = map_vs_truth(_on(f.layers(), truth, out), truth)
+        runs[v or "(defaults)"] = map_vs_truth(_on(f.layers(), truth, planned), truth)
     what = json.loads((out / "run.json").read_text())
     print(f"== {what['sensor']} camera, {what['scenario']}, replayed, {machine()}")
     _print(runs)
     return 0
 
 
-def _on(maps: dict[int, LayerGrid], truth: dict[int, LayerGrid], out: Path
-        ) -> dict[int, LayerGrid]:
+def _on(maps: dict[int, LayerGrid], truth: dict[int, LayerGrid],
+        planned: dict[int, np.ndarray | None]) -> dict[int, LayerGrid]:
     """Each layer's map on its truth's cells, with the run's planned surface (the grids share
     their lattice: the truth was made on the run's maps)."""
     placed = {}
@@ -131,11 +133,9 @@ def _on(maps: dict[int, LayerGrid], truth: dict[int, LayerGrid], out: Path
             continue
         xs, ys = t.centres()
         at = np.stack(np.meshgrid(xs, ys), axis=-1)
-        planned_file = out / "maps" / f"layer-{layer}.npz"
-        planned = LayerGrid.load(planned_file).planned if planned_file.exists() else None
         count = g.sample(g.count.astype(float), at)
         placed[layer] = LayerGrid(t.x0_mm, t.y0_mm, t.cell_mm, g.sample(g.height, at),
-                                  np.nan_to_num(count).astype(np.int64), planned)
+                                  np.nan_to_num(count).astype(np.int64), planned.get(layer))
     return placed
 
 
