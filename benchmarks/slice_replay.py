@@ -1,0 +1,275 @@
+"""Issue 13's slices, one profiler setting against another on the same frames: a calibrated
+simulated run's profiler inputs recorded once, then re-profiled with other `profiler.*` values
+(recalibrated on the same reference beads first) and scored against what the process laid.
+
+Why: a simulated run is in real time and never sends the same frames twice. Through the stereo
+camera the calibrated layer-1 width RMS moves 0.22-0.29 mm from run to run with nothing
+changed, more than most changes to the profiler, so two runs cannot tell two settings apart.
+A replay can: its frames, poses, slice geometries and warm starts are the run's.
+
+  record DIR [--sensor stereo|model] [--scenario nominal|underfill] [--set KEY=VALUE ...]
+      the reference beads through that camera and `cellctl calibrate beads` on them, as
+      benchmarks/sim_cell_calibrated.py does (DIR/ref, DIR/cal.yaml), then the job with
+      --config cal.yaml, every profile_frame call of the capture pipeline kept with its depth
+      crop (DIR/calls.pkl) and the run database with the truth (DIR/run.sqlite). Under a
+      minute; a few MB.
+  replay DIR [--variant "profiler.KEY=VALUE,..."] ... [--no-recalibrate]
+      each variant (none: the defaults) calibrated again on DIR/ref with its settings (unless
+      --no-recalibrate: the run's cal.yaml as it is), then every recorded call profiled again,
+      each slice warm-started from the replayed slice the run warm-started it from. Scored as
+      the report scores a run (report.summary.laid_summaries, on a copy of the run database
+      with the replayed sizes): per layer, measured minus laid width and height, a bead width
+      in from each end. Seconds.
+What a replay cannot change: which frames the run took (capture timing), what the flow loop
+did with the run's own widths (the laid beads are the run's), and the shape a bead learnt
+when the profiler learns it (`profiler.shape: auto`: the run's learnt shape is replayed; a
+variant that pins a shape uses that). The bead ends' extra checks (capture/bead_ends.py) are
+not replayed: the score leaves the ends out, as the issue's figure does.
+Check, printed first: the run's own settings reproduce the run's recorded widths exactly.
+Run: .venv/bin/python benchmarks/slice_replay.py record /tmp/rec-slices
+     .venv/bin/python benchmarks/slice_replay.py replay /tmp/rec-slices \\
+         --variant "" --variant "profiler.sensor.smear_px=2.5"
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import io
+import json
+import pickle
+import shutil
+import sqlite3
+import sys
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _common import machine  # noqa: E402
+from sim_cell_calibrated import WALLS  # noqa: E402
+
+from cellctl.capture import pipeline as pipeline_module  # noqa: E402
+from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
+from cellctl.config import load_settings  # noqa: E402
+from cellctl.config.loader import default_config_path  # noqa: E402
+from cellctl.evaluation.reference_beads import (  # noqa: E402
+    reference_beads,
+    reference_walls,
+    write_reference,
+)
+from cellctl.log import configure_logging  # noqa: E402
+from cellctl.profiler.frame import crop_box, profile_frame  # noqa: E402
+from cellctl.profiler.params import ProfilerParams  # noqa: E402
+from cellctl.profiler.result import SliceProfile  # noqa: E402
+from cellctl.profiler.slice import fixed_shape  # noqa: E402
+from cellctl.report.data import load_run  # noqa: E402
+from cellctl.report.summary import LaidSummary, laid_summaries  # noqa: E402
+from cellctl.sim.cell import simulate  # noqa: E402
+
+_PAD_PX = 2  # around the slice's crop: profile_frame computes the same box on the crop
+
+
+@dataclass
+class Call:
+    """One profile_frame call of the run: its inputs (the depth cropped to the slice's box,
+    K moved to the crop) and, for the call a slice's record came from, which slice it was."""
+
+    seq: int
+    depth: np.ndarray
+    K: np.ndarray
+    T: np.ndarray
+    kwargs: dict[str, Any]  # profile_frame's keywords but `previous`
+    previous_seq: int | None  # the call whose result warm-started this one
+    recorded: SliceProfile
+    slice_key: tuple[int, int] | None = None  # (bead_id, mark index) of a slice's own call
+
+
+def load_calls(out: Path) -> list[Call]:
+    """The recorded calls (kept as plain dicts: a class pickled from a script is __main__'s)."""
+    return [Call(**c) for c in pickle.loads((out / "calls.pkl").read_bytes())]
+
+
+class _Recorder:
+    """Wraps the pipeline's profile_frame and _measure for one run: the first call inside a
+    `_measure` is the one the slice's record holds (capture/pipeline.py); the others are its
+    learning fits and an end slice's halves."""
+
+    def __init__(self) -> None:
+        self.calls: list[Call] = []
+        self._by_result: dict[int, int] = {}
+        self._mark: tuple[int, int] | None = None
+        self._first = False
+
+    def measure(self, original):
+        def wrapped(pipeline, cap, frame, now_pc_t):
+            self._mark, self._first = (cap.mark.bead_id, cap.mark.index), True
+            try:
+                return original(pipeline, cap, frame, now_pc_t)
+            finally:
+                self._mark = None
+        return wrapped
+
+    def profile(self, depth, K, T, params, **kwargs):
+        result = profile_frame(depth, K, T, params, **kwargs)
+        geometry = kwargs.get("geometry")
+        box = (crop_box(geometry, np.asarray(K, float), np.asarray(T, float), depth.shape)
+               if geometry is not None else "no geometry")
+        if isinstance(box, str):  # the run's own result stands: nothing to profile again
+            crop, K_crop = None, np.asarray(K, float)
+        else:
+            rows, cols = box
+            r0, c0 = max(rows.start - _PAD_PX, 0), max(cols.start - _PAD_PX, 0)
+            crop = np.array(depth[r0:rows.stop + _PAD_PX, c0:cols.stop + _PAD_PX])
+            K_crop = np.array(K, float)
+            K_crop[0, 2] -= c0
+            K_crop[1, 2] -= r0
+        previous = kwargs.pop("previous", None)
+        call = Call(len(self.calls), crop, K_crop, np.array(T, float), kwargs,
+                    None if previous is None else self._by_result.get(id(previous)), result)
+        if self._mark is not None and self._first:
+            call.slice_key, self._first = self._mark, False
+        self._by_result[id(result)] = call.seq
+        self.calls.append(call)
+        return result
+
+
+def _calibrate(settings, ref: Path, cal: Path) -> str:
+    """`cellctl calibrate beads` on the recorded reference beads; what it printed."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = calibrate_beads(ref, cal, settings, ("gain",))
+    if rc != 0:
+        raise SystemExit(f"cellctl calibrate beads failed: exit {rc}\n{printed.getvalue()}")
+    return printed.getvalue()
+
+
+def record(out: Path, sensor: str, scenario: str, sets: list[str]) -> int:
+    configure_logging("json", "error")
+    out.mkdir(parents=True, exist_ok=True)
+    base = [f"camera.fake.sensor={sensor}", "logging.level=error", *sets]
+    settings = load_settings(None, base)
+    ref = write_reference(settings.camera, reference_beads(12, seed=7) +
+                          reference_walls(WALLS, seed=8), out / "ref")
+    (out / "calibration.txt").write_text(_calibrate(settings, ref, out / "cal.yaml"))
+    settings = load_settings([default_config_path(), out / "cal.yaml"], base)
+    recorder = _Recorder()
+    original = (pipeline_module.profile_frame, pipeline_module.CapturePipeline._measure)
+    pipeline_module.profile_frame = recorder.profile
+    pipeline_module.CapturePipeline._measure = recorder.measure(original[1])
+    try:
+        result = asyncio.run(simulate(settings, scenario, db_path=out / "run.sqlite"))
+    finally:
+        pipeline_module.profile_frame, pipeline_module.CapturePipeline._measure = original
+    with (out / "calls.pkl").open("wb") as f:
+        pickle.dump([{k.name: getattr(c, k.name) for k in fields(c)} for c in recorder.calls], f)
+    (out / "run.json").write_text(json.dumps({
+        "sensor": sensor, "scenario": scenario, "sets": sets, "run_id": result.run_id,
+        "reference": str(ref.relative_to(out))}))
+    print(f"recorded {sensor} {scenario} in {out}: {len(recorder.calls)} profiler calls")
+    _print({"(the run)": laid_summaries(load_run(out / "run.sqlite", result.run_id))})
+    return 0
+
+
+def profile_again(calls: list[Call], params: ProfilerParams) -> dict[int, SliceProfile]:
+    """Every call profiled with `params`, warm starts chained through the replayed results."""
+    pinned = fixed_shape(params)
+    out: dict[int, SliceProfile] = {}
+    for c in calls:
+        if c.depth is None:
+            out[c.seq] = c.recorded
+            continue
+        previous = out.get(c.previous_seq) if c.previous_seq is not None else None
+        kwargs = dict(c.kwargs)
+        if pinned is not None and kwargs.get("shape") is not None:
+            kwargs["shape"] = pinned
+        out[c.seq] = profile_frame(c.depth, c.K, c.T, params, previous=previous, **kwargs)
+    return out
+
+
+def _scored(run_db: Path, run_id: int, calls: list[Call],
+            results: dict[int, SliceProfile]) -> list[LaidSummary]:
+    """laid_summaries on a copy of the run database with the slices' sizes replaced."""
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "run.sqlite"
+        shutil.copyfile(run_db, db)
+        con = sqlite3.connect(db)
+        with con:
+            for c in calls:
+                if c.slice_key is None:
+                    continue
+                p = results[c.seq]
+                con.execute("UPDATE slices SET ok = ?, width_mm = ?, height_mm = ?, "
+                            "area_mm2 = ?, centre_mm = ? WHERE run_id = ? AND bead_id = ? "
+                            "AND idx = ?", (int(p.ok), p.width_mm, p.height_mm, p.area_mm2,
+                                            p.centre_mm, run_id, *c.slice_key))
+        con.close()
+        return laid_summaries(load_run(db, run_id))
+
+
+def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
+    configure_logging("json", "error")
+    what = json.loads((out / "run.json").read_text())
+    calls = load_calls(out)
+    base = [f"camera.fake.sensor={what['sensor']}", "logging.level=error", *what["sets"]]
+    own = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    again = profile_again(calls, own)
+    same = [abs(again[c.seq].width_mm - c.recorded.width_mm) for c in calls
+            if c.recorded.ok and again[c.seq].ok]
+    lost = sum(c.recorded.ok != again[c.seq].ok for c in calls)
+    print(f"== {what['sensor']} camera, {what['scenario']}, replayed, {machine()}")
+    print(f"  check: the run's own settings give the run's widths: max |replayed - recorded| "
+          f"{max(same, default=0.0):.2g} mm over {len(same)} calls, {lost} ok flags differ")
+    runs = {}
+    for v in variants:
+        sets = [s for s in v.split(",") if s.strip()]
+        settings = load_settings(None, base + sets)
+        cal = out / "cal.yaml"
+        with tempfile.TemporaryDirectory() as tmp:
+            if recalibrate:
+                cal = Path(tmp) / "cal.yaml"
+                _calibrate(settings, out / what["reference"], cal)
+            params = load_settings([default_config_path(), cal], base + sets).profiler
+        label = f"{v or '(defaults)'} [{params.shape}, smear_px {params.sensor.smear_px:g}]"
+        runs[label] = _scored(out / "run.sqlite", what["run_id"], calls,
+                              profile_again(calls, params))
+    _print(runs)
+    return 0
+
+
+def _print(runs: dict[str, list[LaidSummary]]) -> None:
+    print("| variant | layer | slices | width mean / RMS mm | height mean / RMS mm |")
+    print("| --- | --- | --- | --- | --- |")
+    for label, layers in runs.items():
+        for s in layers:
+            print(f"| {label} | {s.layer} | {s.slices} | {s.width_mean_mm:+.3f} / "
+                  f"{s.width_rms_mm:.3f} | {s.height_mean_mm:+.3f} / {s.height_rms_mm:.3f} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="run the calibrated job and keep the profiler's inputs")
+    rec.add_argument("dir", type=Path)
+    rec.add_argument("--sensor", default="stereo", choices=("stereo", "model"))
+    rec.add_argument("--scenario", default="nominal", choices=("nominal", "underfill"))
+    rec.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                     help="a setting for the reference beads, the calibration and the run")
+    rep = sub.add_parser("replay", help="profile the recorded inputs with other settings")
+    rep.add_argument("dir", type=Path)
+    rep.add_argument("--variant", action="append", default=None,
+                     help='comma-separated KEY=VALUE settings ("": the defaults); repeatable')
+    rep.add_argument("--no-recalibrate", dest="recalibrate", action="store_false",
+                     help="use the run's cal.yaml as it is instead of calibrating each variant")
+    args = ap.parse_args(argv)
+    if args.command == "record":
+        return record(args.dir, args.sensor, args.scenario, args.sets)
+    return replay(args.dir, args.variant or [""], args.recalibrate)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
