@@ -46,7 +46,7 @@ camera:
   depth_units_m: 0.0001 # metres per depth unit (the D405's default 0.1 mm)
   read_timeout_s: 1.0   # no frame for this long: a camera fault
   mount:                # T_tool_camera, the thesis's equation 3.1 (docs/capture.md)
-    translation_mm: [0.0, 0.0, -120.0]  # camera origin in the tool frame (tool z points out of the nozzle)
+    translation_mm: [0.0, 0.0, -95.0]   # camera origin in the tool frame (tool z points out of the nozzle); why 95 mm: docs/capture.md
     rotation_deg: [0.0, 0.0, 180.0]     # extrinsic x, y, z rotations
   fake:                 # camera.driver: fake only; null takes the camera model's preset
     noise_mm_at_100mm: null
@@ -64,7 +64,7 @@ camera:
     render_priority: normal   # idle: the worker renders only on spare CPU (the latency benchmark)
     sensor: model             # model: exact render + sensor model; stereo: IR pair + StereoSGBM
     stereo_block: 5           # stereo: matcher block, 5 or 7 px
-    stereo_near_m: 0.08       # stereo: depth range the matcher searches
+    stereo_near_m: 0.07       # stereo: depth range the matcher searches (from the D405's min-Z)
     stereo_far_m: 0.20
     stereo_texture_mm: 0.4    # stereo: surface texture feature size
     stereo_ir_noise: 2.0      # stereo: IR image noise, grey levels RMS

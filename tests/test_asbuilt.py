@@ -25,7 +25,11 @@ from cellctl.store import RunStore, layer_map_blobs
 from devices.mount import CameraMount
 
 K = d405_intrinsics()
-MOUNT = CameraMount(load_settings(None, []).camera)
+# The scenes below were made for a camera 120 mm above the nozzle (the simulated mount until
+# session 16): a pixel there is 0.27 mm, two to a 0.5 mm cell, and the model camera's 1 px blur
+# across a drop hangs 0.37 mm of flank. Closer (the 95 mm default) both effects shrink, so
+# the tests keep the view they were designed on rather than lose their case.
+MOUNT = CameraMount(load_settings(None, ["camera.mount.translation_mm=[0,0,-120]"]).camera)
 ROI = (-15.0, 30.0, -15.0, 65.0, -5.0, 15.0)
 
 

@@ -73,7 +73,7 @@ def test_depth_is_quantised_to_the_configured_unit() -> None:
     frame = camera("camera.depth_units_m=0.0005").read(1.0)
     assert frame.depth_scale_m == 0.0005
     valid = frame.depth[frame.depth > 0].astype(float) * 0.0005
-    assert valid.min() > 0.1 and valid.max() < 0.13  # 120 mm over the substrate
+    assert valid.min() > 0.08 and valid.max() < 0.105  # 95 mm over the substrate
 
 
 def test_dropped_frames_skip_the_counter_like_a_device() -> None:

@@ -32,7 +32,7 @@ def test_reference_beads_calibrate_the_simulated_camera(tmp_path, capsys):
         return np.array([json.loads(line)["width_mm"] for line in out])
 
     raw, calibrated = widths() - laid, widths("--config", str(cal)) - laid
-    assert raw.mean() > 0.1  # the blur fattens a bead's foot
+    assert raw.mean() > 0.05  # the blur fattens a bead's foot (1 px: 0.07 mm at the 95 mm mount)
     assert np.sqrt(np.mean(calibrated**2)) < 0.5 * np.sqrt(np.mean(raw**2))
 
 

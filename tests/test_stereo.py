@@ -122,12 +122,18 @@ def test_the_config_switches_the_sensor() -> None:
     ("camera.fake.sensor=sgbm", "'model' or 'stereo'"),
     ("camera.fake.stereo_block=6", "5 or 7"),
     ("camera.fake.stereo_subpixel=lk", "'refined' or 'sgbm'"),
-    ("camera.fake.stereo_far_m=0.075", "must be above stereo_near_m"),
 ])
 def test_bad_stereo_settings_are_refused(override: str, says: str) -> None:
     with pytest.raises(ConfigError) as exc:
         load_settings(None, [override])
     assert override.split("=")[0] in str(exc.value) and says in str(exc.value)
+
+
+def test_a_search_range_that_ends_before_it_starts_is_refused() -> None:
+    with pytest.raises(ConfigError) as exc:
+        load_settings(None, ["camera.fake.stereo_near_m=0.12", "camera.fake.stereo_far_m=0.1"])
+    assert "camera.fake.stereo_far_m" in str(exc.value)
+    assert "must be above stereo_near_m (0.12)" in str(exc.value)
 
 
 def test_stereo_needs_a_stereo_camera() -> None:

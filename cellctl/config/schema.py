@@ -48,9 +48,9 @@ class MountSection(_Section):
     turned over). `cellctl calibrate plane` then corrects what calipers cannot measure."""
 
     translation_mm: list[float] = Field(
-        [0.0, 0.0, -120.0], min_length=3, max_length=3,
-        description="camera origin in the tool frame, mm (the simulated mount: 120 mm above "
-        "the nozzle tip, on its axis)")
+        [0.0, 0.0, -95.0], min_length=3, max_length=3,
+        description="camera origin in the tool frame, mm (the simulated mount: 95 mm above "
+        "the nozzle tip, on its axis; why 95: docs/capture.md)")
     rotation_deg: list[float] = Field(
         [0.0, 0.0, 180.0], min_length=3, max_length=3,
         description="camera axes in the tool frame: extrinsic rotations about x, y, z, degrees")
@@ -97,7 +97,7 @@ class FakeCameraSection(_Section):
         "frame); stereo: both IR views rendered and matched by OpenCV's StereoSGBM (~13x the "
         "cost: benchmarks/stereo_camera.py); D405 only")
     stereo_block: Literal[5, 7] = Field(5, description="stereo: the matcher's block, px")
-    stereo_near_m: float = Field(0.08, ge=0.07, le=1.0, description="stereo: the nearest depth "
+    stereo_near_m: float = Field(0.07, ge=0.07, le=1.0, description="stereo: the nearest depth "
                                  "the matcher searches (D405 min-Z 7 cm)")
     stereo_far_m: float = Field(0.20, gt=0.07, le=2.0, description="stereo: the farthest depth "
                                 "the matcher searches (a wider range costs search time)")
