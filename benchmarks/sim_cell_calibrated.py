@@ -56,17 +56,28 @@ def run(settings, db: Path) -> tuple[list, np.ndarray]:
     return laid_summaries(load_run(db, result.run_id)), result.end_slice_errors_mm
 
 
+def write_references(settings, out_dir: Path) -> Path:
+    """The user's reference beads through the settings' camera (12 plate beads, seed 7, and
+    WALLS two-layer walls, seed 8) in out_dir; REFERENCE.yaml's path."""
+    return write_reference(settings.camera, reference_beads(12, seed=7) +
+                           reference_walls(WALLS, seed=8), out_dir)
+
+
+def calibrate_on(reference: Path, cal: Path, settings) -> str:
+    """`cellctl calibrate beads` (offset + gain) on `reference` into `cal`; what it printed."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = calibrate_beads(reference, cal, settings, ("gain",))
+    if rc != 0:
+        raise SystemExit(f"cellctl calibrate beads failed: exit {rc}\n{printed.getvalue()}")
+    return printed.getvalue()
+
+
 def calibrate(sensor: str, tmp: Path) -> Path:
     """The user's calibration through this camera: CAL.yaml's path."""
     settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error"])
-    ref = write_reference(settings.camera, reference_beads(12, seed=7) +
-                          reference_walls(WALLS, seed=8), tmp / f"ref-{sensor}")
     cal = tmp / f"cal-{sensor}.yaml"
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        rc = calibrate_beads(ref, cal, settings, ("gain",))
-    if rc != 0:
-        raise SystemExit(f"cellctl calibrate beads failed for {sensor}: exit {rc}")
+    calibrate_on(write_references(settings, tmp / f"ref-{sensor}"), cal, settings)
     made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
     w, a = made["sensor"]["width"], made["sensor"]["area"]
     print(f"  {sensor}: calibrated on 12 reference beads and {WALLS} two-layer walls, "

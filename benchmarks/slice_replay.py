@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
-import io
 import json
 import pickle
 import shutil
@@ -51,17 +49,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 from _common import machine  # noqa: E402
-from sim_cell_calibrated import WALLS  # noqa: E402
+from sim_cell_calibrated import calibrate_on, write_references  # noqa: E402
 
 from cellctl.capture import pipeline as pipeline_module  # noqa: E402
-from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
-from cellctl.evaluation.reference_beads import (  # noqa: E402
-    reference_beads,
-    reference_walls,
-    write_reference,
-)
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.profiler.frame import crop_box, profile_frame  # noqa: E402
 from cellctl.profiler.params import ProfilerParams  # noqa: E402
@@ -138,24 +130,13 @@ class _Recorder:
         return result
 
 
-def _calibrate(settings, ref: Path, cal: Path) -> str:
-    """`cellctl calibrate beads` on the recorded reference beads; what it printed."""
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        rc = calibrate_beads(ref, cal, settings, ("gain",))
-    if rc != 0:
-        raise SystemExit(f"cellctl calibrate beads failed: exit {rc}\n{printed.getvalue()}")
-    return printed.getvalue()
-
-
 def record(out: Path, sensor: str, scenario: str, sets: list[str]) -> int:
     configure_logging("json", "error")
     out.mkdir(parents=True, exist_ok=True)
     base = [f"camera.fake.sensor={sensor}", "logging.level=error", *sets]
     settings = load_settings(None, base)
-    ref = write_reference(settings.camera, reference_beads(12, seed=7) +
-                          reference_walls(WALLS, seed=8), out / "ref")
-    (out / "calibration.txt").write_text(_calibrate(settings, ref, out / "cal.yaml"))
+    ref = write_references(settings, out / "ref")
+    (out / "calibration.txt").write_text(calibrate_on(ref, out / "cal.yaml", settings))
     settings = load_settings([default_config_path(), out / "cal.yaml"], base)
     recorder = _Recorder()
     original = (pipeline_module.profile_frame, pipeline_module.CapturePipeline._measure)
@@ -232,7 +213,7 @@ def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             if recalibrate:
                 cal = Path(tmp) / "cal.yaml"
-                _calibrate(settings, out / what["reference"], cal)
+                calibrate_on(out / what["reference"], cal, settings)
             params = load_settings([default_config_path(), cal], base + sets).profiler
         label = f"{v or '(defaults)'} [{params.shape}, smear_px {params.sensor.smear_px:g}]"
         runs[label] = _scored(out / "run.sqlite", what["run_id"], calls,
