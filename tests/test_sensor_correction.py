@@ -62,6 +62,15 @@ def test_a_correction_to_a_size_not_positive_is_not_applied():
     assert correct(failed, sensor, SensorView(0.0, 100.0)) is failed
 
 
+def test_a_measured_size_of_zero_is_left_as_it_is():
+    """A size the correction would divide by (the area and edges follow w / w0, h / h0): a
+    zero height raised ZeroDivisionError out of the capture pipeline."""
+    sensor = SensorParams(width=SensorTerms(offset_mm=0.2, gain=0.95))
+    prof = correct(_profile(height_mm=0.0), sensor, SensorView(1.0, 95.0))
+    assert prof.width_mm == 8.0 and prof.height_mm == 0.0
+    assert "not applied" in prof.extra["sensor"]
+
+
 def test_view_baseline_orientation_and_distance():
     T = camera_looking_down(0.12)
     origin = T[:3, 3] * np.array([1.0, 1.0, 0.0])

@@ -77,6 +77,10 @@ def profile_fit(
         return fail("the cross-section model did not converge on this slice")
     cos_yaw = 1.0 / math.sqrt(1.0 + slope * slope)
     crest_x, crest_h = fit.crest()
+    if not crest_h >= 0.5 * params.min_bead_height_mm:
+        # a size of no height is no bead (and a sensor correction would divide by it)
+        return fail(f"no bead: the fitted cross-section rises {crest_h:.2f} mm (a bead must "
+                    f"rise at least {params.min_bead_height_mm:.2f} mm)")
     quarter = 0.25 * (fit.xr - fit.xl)
     inset = cs.keep & (xs >= fit.xl + quarter) & (xs <= fit.xr - quarter)
     hin = cs.h[inset]

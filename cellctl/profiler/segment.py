@@ -147,6 +147,14 @@ def segment(
         hinted = _hinted(x, h, hs, expected_centre, neighbour_hint, sigma_bin, sigma)
     if hinted is not None:
         primary, crest_x, crest_h, threshold, neighbour = hinted
+        if crest_h < min_bead_height:
+            # the neighbour stands high beside an axis with nothing on it (the bead not laid
+            # there, or laid elsewhere): the 2 mm fit window then held only the bare layer
+            # below, and a fit of no height through it was taken for a 0.5 mm bead
+            return (f"no bead on the axis: within half a pitch of it the surface rises "
+                    f"{max(crest_h, 0.0):.2f} mm (a bead must rise at least "
+                    f"{min_bead_height:.2f} mm); the neighbour's crest beside it is not "
+                    f"this bead")
     else:
         prominence = max(3.0 * sigma_bin, 0.04 * hmax, 0.5 * min_bead_height)
         peaks = np.array(find_peaks(hs, min_bead_height, prominence), dtype=np.intp)
@@ -253,8 +261,7 @@ def _between(
     threshold: float,
 ) -> Neighbour:
     lo, hi = sorted((primary, other))
-    between = slice(lo, hi + 1)
-    j = lo + int(np.argmin(hs[between]))
+    j = lo + _middle_of_lowest(hs[lo : hi + 1])
     valley_x, valley_h = _valley(x, h, hs, j, lo, hi)
     ncx, nch = _vertex(x, hs, other)
     return Neighbour(
@@ -267,6 +274,24 @@ def _between(
     )
 
 
+def _middle_of_lowest(hs: np.ndarray) -> int:
+    """Index of the lowest bin; of several equally low ones, the middle one. A gap over the
+    layer below is a run of bins clipped to exactly 0, and argmin's first-of-ties put its
+    valley at the left end: next to this bead's own foot when the neighbour lay to its right,
+    which cut the fit window at that foot, and next to the neighbour's foot when it lay to its
+    left. Layer-1 widths then depended on which way the bead ran (+0.06 to +0.10 mm against
+    -0.03 to -0.09 mm per bead, through the stereo camera)."""
+    ties = np.flatnonzero(hs == hs.min())
+    return int(ties[ties.size // 2])
+
+
+def _nearest_of_extreme(v: np.ndarray, at: int, *, largest: bool) -> int:
+    """Index of v's largest (or smallest) value; of ties, the one nearest `at`, so a flat
+    stretch leaves the valley where it was instead of moving it to the stretch's left end."""
+    ties = np.flatnonzero(v == (v.max() if largest else v.min()))
+    return int(ties[np.argmin(np.abs(ties - at))])
+
+
 def _valley(
     x: np.ndarray, h: np.ndarray, hs: np.ndarray, j: int, lo: int, hi: int
 ) -> tuple[float, float]:
@@ -277,10 +302,10 @@ def _valley(
         curv = np.zeros_like(hs)
         curv[1:-1] = hs[:-2] - 2 * hs[1:-1] + hs[2:]
         a, b = max(lo + 1, j - 2), min(hi - 1, j + 2)
-        j = a + int(np.argmax(curv[a : b + 1]))
+        j = a + _nearest_of_extreme(curv[a : b + 1], j - a, largest=True)
         # the minimum of the raw bins around the curvature peak
         a, b = max(lo, j - 1), min(hi, j + 1)
-        j = a + int(np.argmin(h[a : b + 1]))
+        j = a + _nearest_of_extreme(h[a : b + 1], j - a, largest=False)
     vx, vh = _vertex(x, h, j)
     vh = max(min(vh, float(h[j])), float(h[max(lo, j - 1) : min(hi, j + 1) + 1].min()))
     # Only a deep groove is a sharp V; near the top a groove is rounded (filled), and lines

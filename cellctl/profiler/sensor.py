@@ -125,6 +125,9 @@ the record of the raw reading, and the next slice's warm start (`raw_previous`).
     if not profile.ok or sensor.identity:
         return profile
     w0, h0 = profile.width_mm, profile.height_mm
+    if not (w0 > 0.0 and h0 > 0.0):  # nothing to scale the area and edges by
+        profile.extra["sensor"] = "correction not applied: the measured size is <= 0"
+        return profile
     w, h = sensor.width.apply(w0, view), sensor.height.apply(h0, view)
     if not (w > 0.0 and h > 0.0 and math.isfinite(w) and math.isfinite(h)):
         profile.extra["sensor"] = "correction not applied: it gave a size <= 0"
