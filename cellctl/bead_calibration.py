@@ -74,6 +74,7 @@ class MeasuredBead:
     height_mm: float
     view: SensorView
     area_mm2: float = math.nan
+    noise_mm: float = math.nan  # the depth noise of one point, from the plate beside the bead
 
 
 def read_reference(path: str | Path) -> list[ReferenceBead]:
@@ -143,7 +144,8 @@ def measure_reference(bead: ReferenceBead, params: ProfilerParams,
     configured), with no sensor correction (the fit replaces any correction, it does not
     compose with it)."""
     smear = params.sensor.smear_px if smear_px is None else smear_px
-    raw = params.model_copy(update={"sensor": SensorParams(smear_px=smear)})
+    raw = params.model_copy(update={"sensor": SensorParams(smear_px=smear,
+                                                           noise_mm=params.sensor.noise_mm)})
     frames = []
     for path, kind in expand_paths([str(bead.frame)]):
         if kind != "frame":
@@ -165,7 +167,8 @@ def measure_reference(bead: ReferenceBead, params: ProfilerParams,
                         float(np.mean([p.height_mm for p in profiles])),
                         SensorView(float(np.mean([v.across for v in views])),
                                    float(np.mean([v.distance_mm for v in views]))),
-                        float(np.mean([p.area_mm2 for p in profiles])))
+                        float(np.mean([p.area_mm2 for p in profiles])),
+                        float(np.mean([p.extra.get("noise_mm", math.nan) for p in profiles])))
 
 
 def _view(frame, params: ProfilerParams, plane_correction: np.ndarray) -> SensorView:
@@ -290,11 +293,22 @@ def calibrate(refs: list[ReferenceBead], params: ProfilerParams, plane_correctio
                 raise
             tried.append(f"shape {shape}: {exc}")
     best = min((t for t in tried if isinstance(t, Fit)), key=lambda t: t.score)
+    best = replace(best, sensor=best.sensor.model_copy(update={"noise_mm": camera_noise(best)}))
     if walls:
-        best = _choose_smear(best, walls, params.model_copy(update={"shape": best.shape}),
-                             plane_correction)
+        on_walls = params.model_copy(update={
+            "shape": best.shape,
+            "sensor": params.sensor.model_copy(update={"noise_mm": best.sensor.noise_mm})})
+        best = _choose_smear(best, walls, on_walls, plane_correction)
         tried = [best if isinstance(t, Fit) and t.shape == best.shape else t for t in tried]
     return best, tried
+
+
+def camera_noise(fit_: Fit) -> float:
+    """The camera's depth noise of one point: the median over the plate beads of the noise
+    their slices measured on the plate beside them (binning.py's substrate line). A later
+    layer's slice cannot measure it (no substrate shows) and takes it as its least noise."""
+    noise = [b.noise_mm for b in fit_.beads if math.isfinite(b.noise_mm)]
+    return round(float(np.median(noise)), 4) if noise else 0.0
 
 
 def _choose_smear(best: Fit, walls: list[ReferenceBead], params: ProfilerParams,

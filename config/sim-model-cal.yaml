@@ -22,3 +22,4 @@ profiler:
       offset_mm2: -0.0261
       gain: 1.00511
     smear_px: 2.5
+    noise_mm: 0.0641

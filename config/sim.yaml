@@ -36,6 +36,7 @@ profiler:
       offset_mm2: 0.0
       gain: 1.0
     smear_px: 2.5     # px the camera smears depth across a step; a later layer's fit skips the flank that close to a gap below
+    noise_mm: 0.0     # the camera's depth noise of one point (calibrate beads measures it): a later layer's slice assumes at least this
 
 camera:
   driver: fake          # fake (the simulated camera) | realsense (needs pip install 'cellctl[realsense]')

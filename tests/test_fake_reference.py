@@ -65,6 +65,9 @@ def test_the_shipped_calibration_is_what_the_procedure_gives(tmp_path, capsys):
         for term, value in want["sensor"][q].items():
             assert made["sensor"][q][term] == pytest.approx(value, abs=2e-4), (q, term)
     assert made["sensor"]["smear_px"] == want["sensor"]["smear_px"]
+    # the camera's depth noise, measured on the plate beside the beads
+    assert made["sensor"]["noise_mm"] == pytest.approx(want["sensor"]["noise_mm"], abs=2e-4)
+    assert 0.03 < made["sensor"]["noise_mm"] < 0.15
 
 
 def test_two_layer_walls_choose_the_cameras_smear(tmp_path, capsys):

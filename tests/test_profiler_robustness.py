@@ -122,3 +122,24 @@ def test_a_bead_on_the_layer_below_is_measured_from_sparse_quantised_points():
     prof = profile_slice(np.column_stack([x, np.zeros_like(x), z]), substrate_z_mm=0.0)
     assert prof.ok, prof.reason
     assert abs(prof.width_mm - 6.0) < 0.4 and abs(prof.height_mm - 2.0) < 0.2
+
+
+def test_a_held_substrate_takes_the_cameras_noise_where_bin_mates_agree():
+    """Depth in 0.1 mm units with neighbouring points alike (a stereo matcher's window): over
+    half the bin-mates' differences are exactly 0 and the noise read its 0.01 mm floor, in 86 %
+    of the simulated cell's layer-1 slices through the stereo camera. profiler.sensor.noise_mm
+    (the calibration's measure of the camera) is then the least the slice assumes."""
+    from cellctl.profiler.binning import cross_section
+    from cellctl.profiler.sensor import SensorParams
+
+    rng = np.random.default_rng(2)
+    x = np.repeat(np.linspace(-6.0, 6.0, 240), 6)  # six image rows see each column alike
+    z = np.where(np.abs(x) < 3.0, 2.0 * (1.0 - (x / 3.0) ** 2), -2.0)
+    z = np.round((z + np.repeat(rng.normal(0.0, 0.1, 240), 6)) / 0.1) * 0.1
+    assert cross_section(x, z, 0.05, substrate_z=0.0).sigma == pytest.approx(0.01)
+    assert cross_section(x, z, 0.05, substrate_z=0.0, noise_floor=0.1).sigma == 0.1
+    assert cross_section(x, z, 0.05, noise_floor=0.1).sigma != 0.1  # a seen substrate: its own
+    pts = np.column_stack([x, np.zeros_like(x), z])
+    params = ProfilerParams(sensor=SensorParams(noise_mm=0.1))
+    assert profile_slice(pts, params, substrate_z_mm=0.0).extra["noise_mm"] == 0.1
+    assert profile_slice(pts, substrate_z_mm=0.0).extra["noise_mm"] == pytest.approx(0.01)

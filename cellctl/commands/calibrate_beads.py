@@ -96,6 +96,8 @@ def _report(reference: str | Path, best: Fit, tried: list, terms: tuple[str, ...
     else:
         print("  area: follows the width and height (no reference areas: give area_mm2, "
               "weighed, to correct it too)")
+    print(f"  profiler.sensor.noise_mm = {best.sensor.noise_mm:g} (the camera's depth noise "
+          "of one point on the plate beside the beads, median: a later layer's least)")
     _report_walls(best)
     return rms
 

@@ -60,10 +60,13 @@ def cross_section(
     clip_sigmas: float = 4.0,
     clip_floor: float = 0.3,
     substrate_z: float | None = None,
+    noise_floor: float = 0.0,
 ) -> CrossSection:
     """Heights above the substrate line, binned across the bead. `substrate_z` fixes the
     line at that height (a bead on the layer below, whose top cannot be seen beside a wall:
-    what lies lower is the layers below, and counts as height 0)."""
+    what lies lower is the layers below, and counts as height 0). With it the noise comes
+    from bin-mates' differences, at least `noise_floor` (the camera's, measured by the
+    calibration where a substrate shows)."""
     x0 = float(x.min())
     b = ((x - x0) * (1.0 / bin_width)).astype(np.intp)
     nb = int(b.max()) + 1
@@ -117,7 +120,12 @@ def cross_section(
         # valleys between their beads: the line's scatter there read 2 mm, CONTROL_STALE in
         # CI). Nor the scatter about the bin medians: in bins of one or two points, or of
         # depth quantised coarser than its noise, over half of it is exactly 0.
-        sigma = _pair_noise(b, z)
+        # Neighbouring pixels of a stereo frame share the matcher's window and the depth is
+        # quantised (0.1 mm): in 86 % of the cell's layer-1 slices over half the differences
+        # were exactly 0, and the noise read the floor, 0.01 mm against the 0.12 mm the same
+        # camera shows on layer 0. The fit's robust loss then treated nearly every point
+        # as an outlier, slice by slice differently.
+        sigma = max(_pair_noise(b, z), noise_floor)
     ph = pz - (slope * px + offset)
     h = z - (slope * x + offset)
     low = None

@@ -45,7 +45,8 @@ def profile_fit(
         return fail(f"all points share one x position (point spacing {spacing:.3g} mm; need >= "
                     f"{MIN_SPACING_MM:g} mm): no cross-section to measure")
     bin_width = 0.5 * spacing
-    cs = cross_section(x, z, bin_width, substrate_z=substrate_z_mm)
+    cs = cross_section(x, z, bin_width, substrate_z=substrate_z_mm,
+                       noise_floor=params.sensor.noise_mm)
     seg = _segment(cs, params, expected_centre, neighbour_hint)
     if isinstance(seg, str):
         return fail(seg)

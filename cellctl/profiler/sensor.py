@@ -84,6 +84,12 @@ class SensorParams(BaseModel):
         description="how far the camera smears depth across a step, in pixels (a matcher's "
         "half window, flying pixels): on a later layer the fit leaves the flank that close to "
         "a drop below the layer it stands on out (drop_guard.py); 0: off")
+    noise_mm: float = Field(
+        0.0, ge=0.0, le=5.0,
+        description="the camera's depth noise of one point at the working distance (the "
+        "calibration measures it on the plate around its reference beads): the least noise a "
+        "later layer's slice assumes, where no substrate shows to measure it; 0: the slice's "
+        "own estimate alone")
 
     @property
     def identity(self) -> bool:
