@@ -20,6 +20,13 @@ A replay can: its frames, poses, slice geometries and warm starts are the run's.
       the report scores a run (report.summary.laid_summaries, on a copy of the run database
       with the replayed sizes): per layer, measured minus laid width and height, a bead width
       in from each end. Seconds.
+  mirror DIR
+      every recorded call profiled twice with the run's own settings: as the run did, and
+      with the bead frame turned 180 degrees (along and across negated, the neighbour hint
+      and the warm start mirrored): the same world data, so the widths must agree. Per bead,
+      the mean of measured minus laid both ways; per layer, the RMS of the per-slice
+      difference. Session 17 found layer 1 off by up to 0.16 mm per bead this way (a tie
+      broken to the left in segment.py).
 What a replay cannot change: which frames the run took (capture timing), what the flow loop
 did with the run's own widths (the laid beads are the run's), and the shape a bead learnt
 when the profiler learns it (`profiler.shape: auto`: the run's learnt shape is replayed; a
@@ -41,7 +48,7 @@ import shutil
 import sqlite3
 import sys
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +62,7 @@ from cellctl.capture import pipeline as pipeline_module  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
-from cellctl.profiler.frame import crop_box, profile_frame  # noqa: E402
+from cellctl.profiler.frame import SliceGeometry, crop_box, profile_frame  # noqa: E402
 from cellctl.profiler.params import ProfilerParams  # noqa: E402
 from cellctl.profiler.result import SliceProfile  # noqa: E402
 from cellctl.profiler.slice import fixed_shape  # noqa: E402
@@ -222,6 +229,76 @@ def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
     return 0
 
 
+def _mirrored_geometry(g: SliceGeometry) -> SliceGeometry:
+    return SliceGeometry(g.origin, -np.asarray(g.along), -np.asarray(g.across), g.half_along_m,
+                         g.half_across_m)
+
+
+def _mirrored(p: SliceProfile | None) -> SliceProfile | None:
+    """A warm start in the turned frame: the edges swapped and negated, the raw ones too."""
+    if p is None or not p.ok or p.left_edge_mm is None:
+        return p
+    extra = dict(p.extra)
+    raw = extra.get("sensor_raw")
+    if raw is not None:
+        extra["sensor_raw"] = {**raw, "left_edge_mm": -raw["right_edge_mm"],
+                               "right_edge_mm": -raw["left_edge_mm"]}
+    return replace(p, left_edge_mm=-p.right_edge_mm, right_edge_mm=-p.left_edge_mm,
+                   centre_mm=-p.centre_mm, extra=extra)
+
+
+def mirror(out: Path) -> int:
+    configure_logging("json", "error")
+    what = json.loads((out / "run.json").read_text())
+    calls = load_calls(out)
+    base = [f"camera.fake.sensor={what['sensor']}", "logging.level=error", *what["sets"]]
+    params = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    data = load_run(out / "run.sqlite", what["run_id"])
+    as_run, turned = profile_again(calls, params), {}
+    for c in calls:
+        if c.depth is None:
+            turned[c.seq] = c.recorded
+            continue
+        kwargs = dict(c.kwargs)
+        kwargs["geometry"] = _mirrored_geometry(kwargs["geometry"])
+        if kwargs.get("neighbour_hint_mm") is not None:
+            kwargs["neighbour_hint_mm"] = -kwargs["neighbour_hint_mm"]
+        previous = _mirrored(turned.get(c.previous_seq)) if c.previous_seq is not None else None
+        turned[c.seq] = profile_frame(c.depth, c.K, c.T, params, previous=previous, **kwargs)
+    # each slice's s and the margin laid_summaries leaves out at the ends (its target width)
+    where = {(int(b), int(i)): (float(s), float(np.nan_to_num(w, nan=0.0))) for b, i, s, w in zip(
+        data.slices["bead_id"], data.slices["idx"], data.slices["s_mm"],
+        data.slices["target_width_mm"], strict=True)}
+    per_bead: dict[int, list[tuple[float, float]]] = {}
+    for c in calls:
+        a, b = as_run.get(c.seq), turned.get(c.seq)
+        if c.slice_key is None or not (a is not None and a.ok and b is not None and b.ok):
+            continue
+        laid = data.laid.get(c.slice_key[0])
+        if laid is None or c.slice_key not in where:
+            continue
+        s, margin = where[c.slice_key]
+        if s < margin or s > laid["s_mm"][-1] - margin:
+            continue
+        truth = float(np.interp(s, laid["s_mm"], laid["width_mm"]))
+        per_bead.setdefault(c.slice_key[0], []).append((a.width_mm - truth, b.width_mm - truth))
+    print(f"== {what['sensor']} camera, {what['scenario']}: the bead frame turned 180 degrees")
+    print("| bead | slices | as run: mean / RMS mm | turned: mean / RMS mm |")
+    print("| --- | --- | --- | --- |")
+    for bead, v in sorted(per_bead.items()):
+        e = np.array(v)
+        rms = np.sqrt(np.mean(e ** 2, axis=0))
+        print(f"| {bead} | {len(e)} | {e[:, 0].mean():+.3f} / {rms[0]:.3f} | "
+              f"{e[:, 1].mean():+.3f} / {rms[1]:.3f} |")
+    for layer in data.layers:
+        e = np.array([x for b in data.bead_ids(layer) for x in per_bead.get(b, [])])
+        if e.size:
+            d = e[:, 0] - e[:, 1]
+            print(f"  layer {layer}: per-slice |as run - turned| RMS {np.sqrt(np.mean(d ** 2)):.3f}"
+                  f" mm over {len(e)} slices")
+    return 0
+
+
 def _print(runs: dict[str, list[LaidSummary]]) -> None:
     print("| variant | layer | slices | width mean / RMS mm | height mean / RMS mm |")
     print("| --- | --- | --- | --- | --- |")
@@ -246,9 +323,13 @@ def main(argv: list[str] | None = None) -> int:
                      help='comma-separated KEY=VALUE settings ("": the defaults); repeatable')
     rep.add_argument("--no-recalibrate", dest="recalibrate", action="store_false",
                      help="use the run's cal.yaml as it is instead of calibrating each variant")
+    mir = sub.add_parser("mirror", help="the recorded inputs profiled in the turned bead frame")
+    mir.add_argument("dir", type=Path)
     args = ap.parse_args(argv)
     if args.command == "record":
         return record(args.dir, args.sensor, args.scenario, args.sets)
+    if args.command == "mirror":
+        return mirror(args.dir)
     return replay(args.dir, args.variant or [""], args.recalibrate)
 
 

@@ -11,7 +11,10 @@ to the plate the profiler leaves out. No plate bead shows it, and it is the came
 sensor model reads walls best at 2.5 px, the stereo pair at 1.5 (docs/profiler.md). The walls
 do not enter the terms' fit: their reading is offset from a plate bead's by an amount that
 depends on what stands beside them, so a term fitted on lone walls over-corrects a wall of
-many beads (measured: docs/profiler.md, "The smear is the camera's").
+many beads (measured: docs/profiler.md, "The smear is the camera's"). The plate beside the
+plate beads gives the camera's depth noise (`profiler.sensor.noise_mm`), which a later
+layer's slice cannot measure (docs/profiler.md, "Which way the bead ran, and the camera's
+noise").
 """
 
 from __future__ import annotations
