@@ -263,6 +263,8 @@ def mirror(out: Path) -> int:
         kwargs["geometry"] = _mirrored_geometry(kwargs["geometry"])
         if kwargs.get("neighbour_hint_mm") is not None:
             kwargs["neighbour_hint_mm"] = -kwargs["neighbour_hint_mm"]
+        if kwargs.get("shape") is not None and kwargs["shape"].skew:  # a learnt lean turns too
+            kwargs["shape"] = replace(kwargs["shape"], skew=-kwargs["shape"].skew)
         previous = _mirrored(turned.get(c.previous_seq)) if c.previous_seq is not None else None
         turned[c.seq] = profile_frame(c.depth, c.K, c.T, params, previous=previous, **kwargs)
     # each slice's s and the margin laid_summaries leaves out at the ends (its target width)
