@@ -66,8 +66,8 @@ from cellctl.profiler.frame import SliceGeometry, crop_box, profile_frame  # noq
 from cellctl.profiler.params import ProfilerParams  # noqa: E402
 from cellctl.profiler.result import SliceProfile  # noqa: E402
 from cellctl.profiler.slice import fixed_shape  # noqa: E402
-from cellctl.report.data import load_run  # noqa: E402
-from cellctl.report.summary import LaidSummary, laid_summaries  # noqa: E402
+from cellctl.report.data import RunData, load_run  # noqa: E402
+from cellctl.report.summary import LaidSummary, laid_errors, laid_summaries, mean, rms  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
 
 _PAD_PX = 2  # around the slice's crop: profile_frame computes the same box on the crop
@@ -182,6 +182,12 @@ def profile_again(calls: list[Call], params: ProfilerParams) -> dict[int, SliceP
 def _scored(run_db: Path, run_id: int, calls: list[Call],
             results: dict[int, SliceProfile]) -> list[LaidSummary]:
     """laid_summaries on a copy of the run database with the slices' sizes replaced."""
+    return laid_summaries(_replaced(run_db, run_id, calls, results))
+
+
+def _replaced(run_db: Path, run_id: int, calls: list[Call],
+              results: dict[int, SliceProfile]) -> RunData:
+    """The run as loaded from a copy of its database with the slices' sizes replaced."""
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "run.sqlite"
         shutil.copyfile(run_db, db)
@@ -196,7 +202,7 @@ def _scored(run_db: Path, run_id: int, calls: list[Call],
                             "AND idx = ?", (int(p.ok), p.width_mm, p.height_mm, p.area_mm2,
                                             p.centre_mm, run_id, *c.slice_key))
         con.close()
-        return laid_summaries(load_run(db, run_id))
+        return load_run(db, run_id)
 
 
 def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
@@ -253,7 +259,6 @@ def mirror(out: Path) -> int:
     calls = load_calls(out)
     base = [f"camera.fake.sensor={what['sensor']}", "logging.level=error", *what["sets"]]
     params = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
-    data = load_run(out / "run.sqlite", what["run_id"])
     as_run, turned = profile_again(calls, params), {}
     for c in calls:
         if c.depth is None:
@@ -267,37 +272,27 @@ def mirror(out: Path) -> int:
             kwargs["shape"] = replace(kwargs["shape"], skew=-kwargs["shape"].skew)
         previous = _mirrored(turned.get(c.previous_seq)) if c.previous_seq is not None else None
         turned[c.seq] = profile_frame(c.depth, c.K, c.T, params, previous=previous, **kwargs)
-    # each slice's s and the margin laid_summaries leaves out at the ends (its target width)
-    where = {(int(b), int(i)): (float(s), float(np.nan_to_num(w, nan=0.0))) for b, i, s, w in zip(
-        data.slices["bead_id"], data.slices["idx"], data.slices["s_mm"],
-        data.slices["target_width_mm"], strict=True)}
-    per_bead: dict[int, list[tuple[float, float]]] = {}
-    for c in calls:
-        a, b = as_run.get(c.seq), turned.get(c.seq)
-        if c.slice_key is None or not (a is not None and a.ok and b is not None and b.ok):
-            continue
-        laid = data.laid.get(c.slice_key[0])
-        if laid is None or c.slice_key not in where:
-            continue
-        s, margin = where[c.slice_key]
-        if s < margin or s > laid["s_mm"][-1] - margin:
-            continue
-        truth = float(np.interp(s, laid["s_mm"], laid["width_mm"]))
-        per_bead.setdefault(c.slice_key[0], []).append((a.width_mm - truth, b.width_mm - truth))
+    # scored as the report scores: each way's own ok slices, the ends left out
+    runs = [_replaced(out / "run.sqlite", what["run_id"], calls, r) for r in (as_run, turned)]
     print(f"== {what['sensor']} camera, {what['scenario']}: the bead frame turned 180 degrees")
     print("| bead | slices | as run: mean / RMS mm | turned: mean / RMS mm |")
     print("| --- | --- | --- | --- |")
-    for bead, v in sorted(per_bead.items()):
-        e = np.array(v)
-        rms = np.sqrt(np.mean(e ** 2, axis=0))
-        print(f"| {bead} | {len(e)} | {e[:, 0].mean():+.3f} / {rms[0]:.3f} | "
-              f"{e[:, 1].mean():+.3f} / {rms[1]:.3f} |")
-    for layer in data.layers:
-        e = np.array([x for b in data.bead_ids(layer) for x in per_bead.get(b, [])])
-        if e.size:
-            d = e[:, 0] - e[:, 1]
-            print(f"  layer {layer}: per-slice |as run - turned| RMS {np.sqrt(np.mean(d ** 2)):.3f}"
-                  f" mm over {len(e)} slices")
+    per_layer = []
+    for layer in runs[0].layers:
+        differences = []
+        for bead in runs[0].bead_ids(layer):
+            a, b = (laid_errors(run, bead) for run in runs)
+            if a is None or b is None:
+                continue
+            print(f"| {bead} | {len(a[1])} / {len(b[1])} | {mean(a[1]):+.3f} / {rms(a[1]):.3f} | "
+                  f"{mean(b[1]):+.3f} / {rms(b[1]):.3f} |")
+            _, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
+            differences.append(a[1][ia] - b[1][ib])
+        if differences:
+            d = np.concatenate(differences)
+            per_layer.append(f"  layer {layer}: per-slice |as run - turned| RMS {rms(d):.3f} mm "
+                             f"over {d.size} slices measured both ways")
+    print("\n".join(per_layer))
     return 0
 
 

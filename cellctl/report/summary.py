@@ -72,24 +72,35 @@ def mean(values: np.ndarray) -> float:
     return float(np.mean(v)) if v.size else float("nan")
 
 
+def laid_errors(data: RunData, bead_id: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One laid bead's measured slices, a bead width (its target, when it has one) in from
+    each end of what was laid: their indices, and measured minus laid width and height there
+    (None: the process laid nothing of it). The ends are left out as in the issue's figures:
+    the start builds up and the end is the blob where the tool stops, where a 2.5 mm slice
+    and a 0.5 mm row differ."""
+    laid = data.laid.get(bead_id)
+    if laid is None or not len(laid["s_mm"]):
+        return None
+    s = data.slices.where((data.slices["bead_id"] == bead_id) & data.slices.ok)
+    margin = np.nan_to_num(s["target_width_mm"], nan=0.0)
+    keep = (s["s_mm"] >= margin) & (s["s_mm"] <= laid["s_mm"][-1] - margin)
+    at = s["s_mm"][keep]
+    return (s["idx"][keep], s["width_mm"][keep] - np.interp(at, laid["s_mm"], laid["width_mm"]),
+            s["height_mm"][keep] - np.interp(at, laid["s_mm"], laid["height_mm"]))
+
+
 def laid_summaries(data: RunData) -> list[LaidSummary]:
-    """Per layer with laid rows: every measured slice of a laid bead, a bead width (its
-    target, when it has one) in from each end of what was laid, minus the laid width and
-    height there. The ends are left out as in the issue's figures: the start builds up and
-    the end is the blob where the tool stops, where a 2.5 mm slice and a 0.5 mm row differ."""
+    """Per layer with laid rows: `laid_errors` over every laid bead of the layer."""
     out = []
     for layer in data.layers:
         dw, dh = [], []
         for bead_id in data.bead_ids(layer):
-            laid = data.laid.get(bead_id)
-            if laid is None or not len(laid["s_mm"]):
+            errors = laid_errors(data, bead_id)
+            if errors is None:
                 continue
-            s = data.slices.where((data.slices["bead_id"] == bead_id) & data.slices.ok)
-            margin = np.nan_to_num(s["target_width_mm"], nan=0.0)
-            keep = (s["s_mm"] >= margin) & (s["s_mm"] <= laid["s_mm"][-1] - margin)
-            at = s["s_mm"][keep]
-            dw.append(s["width_mm"][keep] - np.interp(at, laid["s_mm"], laid["width_mm"]))
-            dh.append(s["height_mm"][keep] - np.interp(at, laid["s_mm"], laid["height_mm"]))
+            dw.append(errors[1])
+            dh.append(errors[2])
         if not dw:
             continue
         w, h = np.concatenate(dw), np.concatenate(dh)
