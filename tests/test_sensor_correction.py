@@ -54,6 +54,21 @@ def test_correction_terms_and_what_follows_them():
     assert prof.width_mm == pytest.approx(5.5)  # raw_previous copied, did not change it
 
 
+def test_the_crest_z_moves_with_the_height():
+    """The next layer stands on the crest's z (capture/pipeline.py's layer tops) and the
+    layer-to-layer control reads it: a raw crest there put a stereo camera's layer 1 base
+    0.04 mm high and its width 0.05 mm narrow (docs/profiler.md)."""
+    sensor = SensorParams(height=SensorTerms(offset_mm=0.0157, gain=0.957))
+    prof = correct(_profile(extra={"top_z_mm": 2.3}), sensor, SensorView(1.0, 95.0))
+    assert prof.height_mm == pytest.approx(0.0157 + 0.957 * 2.0)
+    assert prof.extra["top_z_mm"] == pytest.approx(2.3 + prof.height_mm - 2.0, abs=1e-4)
+    assert prof.extra["sensor_raw"]["top_z_mm"] == 2.3
+    assert prof.to_dict()["top_z_mm"] == prof.extra["top_z_mm"]  # what the record holds
+    width_only = SensorParams(width=SensorTerms(offset_mm=0.2))
+    assert correct(_profile(extra={"top_z_mm": 2.3}), width_only,
+                   SensorView(1.0, 95.0)).extra["top_z_mm"] == 2.3
+
+
 def test_a_correction_to_a_size_not_positive_is_not_applied():
     sensor = SensorParams(width=SensorTerms(offset_mm=-9.0))
     prof = correct(_profile(), sensor, SensorView(0.0, 100.0))

@@ -10,11 +10,11 @@ theta is the angle between the stereo baseline (the camera's x axis) and the bea
 (90 degrees: the baseline runs across the bead), d the distance from the camera to the
 slice along the optical axis. The defaults (offset 0, gain 1, the rest 0) change nothing;
 `cellctl calibrate beads` fits the terms by least squares on reference beads. The mean
-height follows the height ratio and the area the width and height ratios (the section keeps
-its shape), unless the reference beads' areas were known and the area has its own offset and
-gain (`area`: a pinned family reads the width best but carries its own fill factor, and the
-flow loop controls on area); the edges move symmetrically about the centre. Why this model:
-docs/profiler.md.
+height follows the height ratio, the crest's z the height's change, and the area the width
+and height ratios (the section keeps its shape), unless the reference beads' areas were known
+and the area has its own offset and gain (`area`: a pinned family reads the width best but
+carries its own fill factor, and the flow loop controls on area); the edges move
+symmetrically about the centre. Why this model: docs/profiler.md.
 """
 
 from __future__ import annotations
@@ -126,8 +126,11 @@ def view_of(T_world_camera: np.ndarray, along: np.ndarray, origin_m: np.ndarray)
 def correct(profile, sensor: SensorParams, view: SensorView):
     """The profile with its width and height corrected (in place; returned). A profile that
     measured nothing, or a correction that would make a size not positive, is left as it is
-    (the latter with extra['sensor'] saying so). extra['sensor_raw'] keeps what was measured:
-the record of the raw reading, and the next slice's warm start (`raw_previous`)."""
+    (the latter with extra['sensor'] saying so). The crest's z (extra['top_z_mm']) moves with
+the height: the next layer's base and the layer-to-layer control read it, and a raw crest
+there put a stereo camera's layer 1 0.04 mm too high (docs/profiler.md). extra['sensor_raw']
+keeps what was measured: the record of the raw reading, and the next slice's warm start
+(`raw_previous`)."""
     if not profile.ok or sensor.identity:
         return profile
     w0, h0 = profile.width_mm, profile.height_mm
@@ -148,6 +151,10 @@ the record of the raw reading, and the next slice's warm start (`raw_previous`).
         profile.area_mm2 = corrected_area(sensor, profile.area_mm2, rw, rh)
     if profile.mean_height_mm is not None:
         profile.mean_height_mm *= rh
+    top = profile.extra.get("top_z_mm")
+    if top is not None:  # the crest moves with the height: the next layer stands on it
+        profile.extra["sensor_raw"]["top_z_mm"] = top
+        profile.extra["top_z_mm"] = round(top + (h - h0), 4)
     if profile.left_edge_mm is not None and profile.right_edge_mm is not None:
         c = 0.5 * (profile.left_edge_mm + profile.right_edge_mm)
         profile.left_edge_mm, profile.right_edge_mm = c - 0.5 * w, c + 0.5 * w
