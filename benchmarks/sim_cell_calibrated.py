@@ -8,13 +8,17 @@ For each camera model (`camera.fake.sensor`: model, stereo):
    7, and 6 two-layer single-bead walls, seed 8), then `cellctl calibrate beads` on them
    (offset + gain on the plate beads, the cross-section family chosen, the camera's smear
    chosen on the walls), then `cellctl simulate nominal --config CAL.yaml`.
+3. the stereo camera once more with the baseline across the beads (`camera.mount.rotation_deg
+   [0, 0, 180]`, the simulated mount until session 18), calibrated the same way: reported
+   beside the targets, not checked (docs/capture.md: why the simulated mount runs the
+   baseline along the beads).
 Each run is scored on its run database as the report does (report.summary.laid_summaries):
 every ok slice of a laid bead, from a bead width after its start to a bead width before its
 end, measured minus laid width. Targets (issue 13): per layer, mean within +-0.1 mm, RMS <=
 0.15 mm. The bead ends that window leaves out are scored beside it: the ok slices within a
 bead width of an end, against the laid width there (issue 14: within 0.2 mm).
 Run: .venv/bin/python benchmarks/sim_cell_calibrated.py [--sensors model,stereo]
-(about 3 minutes: each job in real time)
+(about 4 minutes: each job in real time)
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from cellctl.sim.cell import simulate  # noqa: E402
 
 MEAN_MM, RMS_MM = 0.1, 0.15
 WALLS = 6  # two-layer single-bead walls among the reference: they choose the camera's smear
+ACROSS = "camera.mount.rotation_deg=[0,0,180]"  # the stereo baseline across the job's beads
 
 
 def run(settings, db: Path) -> tuple[list, np.ndarray]:
@@ -73,14 +78,15 @@ def calibrate_on(reference: Path, cal: Path, settings) -> str:
     return printed.getvalue()
 
 
-def calibrate(sensor: str, tmp: Path) -> Path:
-    """The user's calibration through this camera: CAL.yaml's path."""
-    settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error"])
-    cal = tmp / f"cal-{sensor}.yaml"
-    calibrate_on(write_references(settings, tmp / f"ref-{sensor}"), cal, settings)
+def calibrate(sensor: str, tmp: Path, sets: tuple[str, ...] = (), label: str = "") -> Path:
+    """The user's calibration through this camera (with `sets` over the defaults): CAL.yaml's
+    path."""
+    settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error", *sets])
+    cal = tmp / f"cal-{sensor}{label}.yaml"
+    calibrate_on(write_references(settings, tmp / f"ref-{sensor}{label}"), cal, settings)
     made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
     w, a = made["sensor"]["width"], made["sensor"]["area"]
-    print(f"  {sensor}: calibrated on 12 reference beads and {WALLS} two-layer walls, "
+    print(f"  {sensor}{label}: calibrated on 12 reference beads and {WALLS} two-layer walls, "
           f"profiler.shape {made['shape']}; width {w['offset_mm']:+.4f} mm + {w['gain']:.4f} x "
           f"measured, area {a['offset_mm2']:+.4f} mm^2 + {a['gain']:.4f} x measured, smear_px "
           f"{made['sensor']['smear_px']:g} (the walls' choice)")
@@ -91,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default="model,stereo",
                     help="camera.fake.sensor values, comma-separated (default model,stereo)")
+    ap.add_argument("--no-across", dest="across", action="store_false",
+                    help="leave out the stereo run with the baseline across the beads")
     args = ap.parse_args(argv)
     configure_logging("json", "error")
     print(f"== the simulated cell through each fake camera, calibrated as a user would, {machine()}")
@@ -105,6 +113,12 @@ def main(argv: list[str] | None = None) -> int:
                                                  "logging.level=error"])
                 layers, ends = run(settings, tmp / f"{sensor}-{label}.sqlite")
                 rows.append((sensor, label, layers, ends))
+        if args.across and "stereo" in args.sensors.split(","):
+            cal = calibrate("stereo", tmp, (ACROSS,), " across")
+            settings = load_settings([default_config_path(), cal],
+                                     ["camera.fake.sensor=stereo", "logging.level=error", ACROSS])
+            layers, ends = run(settings, tmp / "stereo-across.sqlite")
+            rows.append(("stereo, baseline across", "calibrated (not a target)", layers, ends))
     print("| camera | calibration | layer | slices | width mean / RMS mm | height mean / RMS mm "
           "| end slices > 0.2 mm / worst mm |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
@@ -116,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{s.width_rms_mm:.3f} | {s.height_mean_mm:+.3f} / {s.height_rms_mm:.3f} | "
                   f"{end} |")
     for sensor, label, layers, _ in rows:
-        if label != "calibrated":
+        if label != "calibrated":  # the across mount is reported, not checked
             continue
         for s in layers:
             check(f"{sensor}, calibrated, layer {s.layer}: measured - laid width mean within "

@@ -48,7 +48,7 @@ camera:
   read_timeout_s: 1.0   # no frame for this long: a camera fault
   mount:                # T_tool_camera, the thesis's equation 3.1 (docs/capture.md)
     translation_mm: [0.0, 0.0, -95.0]   # camera origin in the tool frame (tool z points out of the nozzle); why 95 mm: docs/capture.md
-    rotation_deg: [0.0, 0.0, 180.0]     # extrinsic x, y, z rotations
+    rotation_deg: [0.0, 0.0, 90.0]      # extrinsic x, y, z rotations; 90: the stereo baseline along the job's beads (docs/capture.md)
   fake:                 # camera.driver: fake only; null takes the camera model's preset
     noise_mm_at_100mm: null
     edge_blur_px: null

@@ -52,8 +52,10 @@ class MountSection(_Section):
         description="camera origin in the tool frame, mm (the simulated mount: 95 mm above "
         "the nozzle tip, on its axis; why 95: docs/capture.md)")
     rotation_deg: list[float] = Field(
-        [0.0, 0.0, 180.0], min_length=3, max_length=3,
-        description="camera axes in the tool frame: extrinsic rotations about x, y, z, degrees")
+        [0.0, 0.0, 90.0], min_length=3, max_length=3,
+        description="camera axes in the tool frame: extrinsic rotations about x, y, z, degrees "
+        "(the simulated mount: 90, the stereo baseline along the simulated job's beads; why: "
+        "docs/capture.md)")
 
 
 class FakeCameraSection(_Section):
