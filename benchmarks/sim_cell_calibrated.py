@@ -55,6 +55,11 @@ WALLS = 6  # two-layer single-bead walls among the reference: they choose the ca
 ACROSS = "camera.mount.rotation_deg=[0,0,180]"  # the stereo baseline across the job's beads
 
 
+def overrides(sensor: str, sets: tuple[str, ...] | list[str] = ()) -> list[str]:
+    """The --set values of a run through this camera (and `sets`), logging quiet."""
+    return [f"camera.fake.sensor={sensor}", "logging.level=error", *sets]
+
+
 def run(settings, db: Path) -> tuple[list, np.ndarray]:
     """The nominal job; its per-layer laid summaries and its end-slice errors."""
     result = asyncio.run(simulate(settings, "nominal", db_path=db))
@@ -81,7 +86,7 @@ def calibrate_on(reference: Path, cal: Path, settings) -> str:
 def calibrate(sensor: str, tmp: Path, sets: tuple[str, ...] = (), label: str = "") -> Path:
     """The user's calibration through this camera (with `sets` over the defaults): CAL.yaml's
     path."""
-    settings = load_settings(None, [f"camera.fake.sensor={sensor}", "logging.level=error", *sets])
+    settings = load_settings(None, overrides(sensor, sets))
     cal = tmp / f"cal-{sensor}{label}.yaml"
     calibrate_on(write_references(settings, tmp / f"ref-{sensor}{label}"), cal, settings)
     made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
@@ -102,35 +107,34 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     configure_logging("json", "error")
     print(f"== the simulated cell through each fake camera, calibrated as a user would, {machine()}")
-    rows = []
+    rows = []  # (camera, calibration, checked against the targets, layers, end errors)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for sensor in args.sensors.split(","):
             cal = calibrate(sensor, tmp)
             for label, paths in (("uncalibrated", [default_config_path()]),
                                  ("calibrated", [default_config_path(), cal])):
-                settings = load_settings(paths, [f"camera.fake.sensor={sensor}",
-                                                 "logging.level=error"])
+                settings = load_settings(paths, overrides(sensor))
                 layers, ends = run(settings, tmp / f"{sensor}-{label}.sqlite")
-                rows.append((sensor, label, layers, ends))
+                rows.append((sensor, label, label == "calibrated", layers, ends))
         if args.across and "stereo" in args.sensors.split(","):
             cal = calibrate("stereo", tmp, (ACROSS,), " across")
-            settings = load_settings([default_config_path(), cal],
-                                     ["camera.fake.sensor=stereo", "logging.level=error", ACROSS])
+            settings = load_settings([default_config_path(), cal], overrides("stereo", (ACROSS,)))
             layers, ends = run(settings, tmp / "stereo-across.sqlite")
-            rows.append(("stereo, baseline across", "calibrated (not a target)", layers, ends))
+            rows.append(("stereo, baseline across", "calibrated (not a target)", False, layers,
+                         ends))
     print("| camera | calibration | layer | slices | width mean / RMS mm | height mean / RMS mm "
           "| end slices > 0.2 mm / worst mm |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    for sensor, label, layers, ends in rows:
+    for sensor, label, _, layers, ends in rows:
         off = int(np.sum(np.abs(ends) > 0.2))
         end = f"{off} of {ends.size} / {np.max(np.abs(ends)):.2f}" if ends.size else "none"
         for s in layers:
             print(f"| {sensor} | {label} | {s.layer} | {s.slices} | {s.width_mean_mm:+.3f} / "
                   f"{s.width_rms_mm:.3f} | {s.height_mean_mm:+.3f} / {s.height_rms_mm:.3f} | "
                   f"{end} |")
-    for sensor, label, layers, _ in rows:
-        if label != "calibrated":  # the across mount is reported, not checked
+    for sensor, _, checked, layers, _ in rows:
+        if not checked:  # uncalibrated, and the across mount: reported
             continue
         for s in layers:
             check(f"{sensor}, calibrated, layer {s.layer}: measured - laid width mean within "

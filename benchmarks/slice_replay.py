@@ -56,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 from _common import machine  # noqa: E402
-from sim_cell_calibrated import calibrate_on, write_references  # noqa: E402
+from sim_cell_calibrated import calibrate_on, overrides, write_references  # noqa: E402
 
 from cellctl.capture import pipeline as pipeline_module  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
@@ -140,7 +140,7 @@ class _Recorder:
 def record(out: Path, sensor: str, scenario: str, sets: list[str]) -> int:
     configure_logging("json", "error")
     out.mkdir(parents=True, exist_ok=True)
-    base = [f"camera.fake.sensor={sensor}", "logging.level=error", *sets]
+    base = overrides(sensor, sets)
     settings = load_settings(None, base)
     ref = write_references(settings, out / "ref")
     (out / "calibration.txt").write_text(calibrate_on(ref, out / "cal.yaml", settings))
@@ -205,12 +205,18 @@ def _replaced(run_db: Path, run_id: int, calls: list[Call],
         return load_run(db, run_id)
 
 
+def _recording(out: Path) -> tuple[dict[str, Any], list[Call], list[str], ProfilerParams]:
+    """A recording's run.json, its calls, the run's --set values and its own profiler
+    settings (the defaults, then its cal.yaml)."""
+    what = json.loads((out / "run.json").read_text())
+    base = overrides(what["sensor"], what["sets"])
+    own = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    return what, load_calls(out), base, own
+
+
 def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
     configure_logging("json", "error")
-    what = json.loads((out / "run.json").read_text())
-    calls = load_calls(out)
-    base = [f"camera.fake.sensor={what['sensor']}", "logging.level=error", *what["sets"]]
-    own = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    what, calls, base, own = _recording(out)
     again = profile_again(calls, own)
     same = [abs(again[c.seq].width_mm - c.recorded.width_mm) for c in calls
             if c.recorded.ok and again[c.seq].ok]
@@ -255,10 +261,7 @@ def _mirrored(p: SliceProfile | None) -> SliceProfile | None:
 
 def mirror(out: Path) -> int:
     configure_logging("json", "error")
-    what = json.loads((out / "run.json").read_text())
-    calls = load_calls(out)
-    base = [f"camera.fake.sensor={what['sensor']}", "logging.level=error", *what["sets"]]
-    params = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    what, calls, _, params = _recording(out)
     as_run, turned = profile_again(calls, params), {}
     for c in calls:
         if c.depth is None:
