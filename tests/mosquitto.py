@@ -14,6 +14,7 @@ import socket
 import subprocess
 import threading
 import time
+from collections.abc import Callable, Hashable
 from pathlib import Path
 
 import paho.mqtt.client as paho
@@ -101,10 +102,17 @@ class Subscriber:
         with self._lock:
             return [json.loads(p) for t, p, _ in self.messages if t.endswith(suffix)]
 
-    def wait_for(self, suffix: str, count: int, timeout_s: float = 20.0) -> list[dict]:
-        """At least `count` messages on `suffix` (a bound on a hang, not a timing)."""
+    def wait_for(self, suffix: str, count: int, timeout_s: float = 20.0,
+                 key: Callable[[dict], Hashable] | None = None) -> list[dict]:
+        """At least `count` messages on `suffix` (a bound on a hang, not a timing); with `key`,
+        at least `count` distinct keys, so a redelivery (QoS 1 is at least once) does not end
+        the wait before the last messages have come."""
         deadline = time.monotonic() + timeout_s
-        while len(got := self.on(suffix)) < count and time.monotonic() < deadline:
+
+        def seen(got: list[dict]) -> int:
+            return len(got) if key is None else len({key(m) for m in got})
+
+        while seen(got := self.on(suffix)) < count and time.monotonic() < deadline:
             time.sleep(0.02)
         return got
 

@@ -106,7 +106,7 @@ def test_nothing_is_lost_when_the_broker_restarts_mid_stream(broker, subscriber)
         return pub
 
     pub = asyncio.run(main())
-    got = subscriber.wait_for("/slices", 90)
+    got = subscriber.wait_for("/slices", 90, key=lambda m: (m["bead_id"], m["idx"]))
     keys = [(m["bead_id"], m["idx"]) for m in got]
     want = [(r["bead_id"], r["idx"]) for r in map(row, range(90))]
     # at least once, in order: a message in flight on either leg when the broker went (the
