@@ -16,6 +16,7 @@ import random
 import time
 from dataclasses import dataclass, field
 
+from cellctl.aio import cancel_and_wait
 from cellctl.link.codec import FrameDecoder, encode
 from cellctl.link.motion import MotionEvent, Trajectory
 from cellctl.link.protocol import (
@@ -160,8 +161,7 @@ class FakeIRC5:
         try:
             return await self._run_link()
         finally:
-            egm.cancel()
-            await asyncio.gather(egm, return_exceptions=True)
+            await cancel_and_wait(egm)
 
     async def _run_link(self) -> FakeReport:
         events = list(self.traj.events)
@@ -216,7 +216,8 @@ class _Session:
             self._rx.cancel()
         try:
             self.writer.close()
-            await asyncio.wait_for(self.writer.wait_closed(), 1.0)
+            async with asyncio.timeout(1.0):
+                await self.writer.wait_closed()
         except (ConnectionError, OSError, TimeoutError):
             pass
 
@@ -234,7 +235,8 @@ class _Session:
         self.writer.write(data)
         await self.writer.drain()
         while True:
-            chunk = await asyncio.wait_for(self.reader.read(4096), 5.0)
+            async with asyncio.timeout(5.0):
+                chunk = await self.reader.read(4096)
             if not chunk:
                 return False
             for frame in self.decoder.feed(chunk):

@@ -33,6 +33,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from cellctl.aio import cancel_and_wait
 from cellctl.config.schema import ActuatorSection
 from devices.modbus import counts_to_raw, quiet_pymodbus, raw_to_counts, value_to_counts
 
@@ -151,9 +152,7 @@ class FakeValve:
     async def close(self) -> None:
         tasks = [t for t in (self._watchdog, *self._sleeping) if t is not None]
         self._watchdog = None
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await cancel_and_wait(*tasks)
         server, self._server = self._server, None
         if server is not None:
             await server.shutdown()

@@ -23,6 +23,7 @@ from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 from pymodbus.pdu import ModbusPDU
 
+from cellctl.aio import cancel_and_wait
 from cellctl.config.schema import ActuatorSection
 from cellctl.log import get_logger
 from devices.actuator import ActuatorError, ActuatorInfo, ActuatorTimeout
@@ -208,8 +209,7 @@ class ModbusActuator:
         self._open = False
         task, self._heartbeat = self._heartbeat, None
         if task is not None:
-            task.cancel()
-            await asyncio.gather(task, return_exceptions=True)
+            await cancel_and_wait(task)
         client, self._client = self._client, None
         if client is not None:
             client.close()

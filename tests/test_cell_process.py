@@ -95,7 +95,8 @@ async def test_a_cell_that_hangs_says_what_it_was_doing(monkeypatch, capfd) -> N
         assert outcome.beads == {}
     finally:
         peers.close()
-    assert "the simulated cell's threads, each stack" in capfd.readouterr().err  # on its stderr
+    err = capfd.readouterr().err  # on its stderr: the threads' stacks, and the loop's tasks
+    assert "the simulated cell's threads, each stack" in err and "task beat:" in err
 
 
 @pytest.mark.timeout(120)

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
 import sys
 import time
 from pathlib import Path
 
+from cellctl.aio import wait_set
 from cellctl.config import Settings
 from cellctl.log import get_logger
 
@@ -82,8 +82,7 @@ async def _follow(dsn: str, db: Path, as_json: bool, every_s: float) -> int:
             code = await asyncio.to_thread(_once, dsn, db, as_json)
             if code != 0:
                 log.warning("sync_failed", retry_in_s=every_s)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), every_s)
+            await wait_set(stop, every_s)
     return 0
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.aio import cancel_and_wait
 from cellctl.config.schema import EgmSection
 from cellctl.faults import FaultLog
 from cellctl.link.allow import AllowList
@@ -120,8 +121,7 @@ class EgmReceiver(asyncio.DatagramProtocol):
 
     async def close(self) -> None:
         if self._watch is not None:
-            self._watch.cancel()
-            await asyncio.gather(self._watch, return_exceptions=True)
+            await cancel_and_wait(self._watch)
         if self._transport is not None:
             self._transport.close()
         self._transport = self._watch = None

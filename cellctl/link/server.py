@@ -296,7 +296,8 @@ class _Session:
             self._heartbeat = asyncio.create_task(self._beat(), name="robot-heartbeat")
             while not self._closed:
                 try:
-                    data = await asyncio.wait_for(self.reader.read(65536), cfg.receive_timeout_s)
+                    async with asyncio.timeout(cfg.receive_timeout_s):
+                        data = await self.reader.read(65536)
                 except TimeoutError:
                     self._fault("LINK_STALLED", f"nothing for {cfg.receive_timeout_s:g} s")
                     return
@@ -341,7 +342,8 @@ class _Session:
         while True:
             left = deadline - time.monotonic()
             try:
-                data = await asyncio.wait_for(self.reader.read(65536), max(left, 0.0))
+                async with asyncio.timeout(max(left, 0.0)):
+                    data = await self.reader.read(65536)
             except TimeoutError:
                 self._fault("LINK_HANDSHAKE_TIMEOUT", f"no HELLO within {cfg.hello_timeout_s:g} s")
                 return False
@@ -507,7 +509,8 @@ class _Session:
 async def _close(writer: asyncio.StreamWriter) -> None:
     try:
         writer.close()
-        await asyncio.wait_for(writer.wait_closed(), 1.0)
+        async with asyncio.timeout(1.0):
+            await writer.wait_closed()
     except (ConnectionError, OSError, TimeoutError):
         pass
 

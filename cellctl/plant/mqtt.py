@@ -25,7 +25,6 @@ keeps up to `mqtt.buffer` messages; beyond that the oldest is dropped, counted a
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import math
 import threading
@@ -38,6 +37,7 @@ from typing import Any
 
 import aiomqtt
 
+from cellctl.aio import cancel_and_wait, wait_set
 from cellctl.config.schema import MqttSection
 from cellctl.faults import Fault, FaultLog
 from cellctl.log import get_logger
@@ -174,11 +174,10 @@ class MqttPublisher:
         self._closing.set()
         self._wake.set()
         try:
-            await asyncio.wait_for(asyncio.shield(self._task), FLUSH_S + 2.0)
+            async with asyncio.timeout(FLUSH_S + 2.0):
+                await asyncio.shield(self._task)
         except TimeoutError:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            await cancel_and_wait(self._task)
         self._task = None
         if self._queue:
             log.warning("mqtt_unsent", messages=len(self._queue), **asdict(self.counters))
@@ -222,8 +221,7 @@ class MqttPublisher:
                         f"reconnecting every {self.cfg.reconnect_s:g} s")
                 if self._closing.is_set():
                     return  # stopping with no broker: the will says offline
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._closing.wait(), self.cfg.reconnect_s)
+                await wait_set(self._closing, self.cfg.reconnect_s)
 
     async def _send(self, client: aiomqtt.Client) -> None:
         """The queue, in order, until closing (then what is left, within FLUSH_S)."""
@@ -258,8 +256,7 @@ class MqttPublisher:
             if self._queue or self._closing.is_set():
                 continue
             wait = self.cfg.state_every_s - (time.monotonic() - last_state)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), max(wait, 0.01))
+            await wait_set(self._wake, max(wait, 0.01))
 
     def _state_payload(self) -> str:
         try:

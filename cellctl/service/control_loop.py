@@ -20,11 +20,11 @@ controller's clamp and slew limit, and by the driver's own clamp.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from cellctl.aio import wait_set
 from cellctl.control.flow import FlowController
 from cellctl.faults import FaultLog
 from cellctl.link.pose_buffer import PoseBuffer
@@ -207,8 +207,7 @@ class ControlLoop:
                 if delay < -self.period:  # fell behind (a stall): do not catch up in a burst
                     next_t = self.clock()
                     delay = 0.0
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), max(delay, 0.0))
+                await wait_set(stop, delay)
         finally:
             await self.go_safe("stop")
 

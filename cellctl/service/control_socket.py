@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cellctl.aio import cancel_and_wait
 from cellctl.log import get_logger
 
 MAX_REQUEST = 64 * 1024  # bytes in one request line
@@ -66,9 +67,7 @@ class ControlSocket:
         if self._server is None:
             return
         self._server.close()
-        for task in list(self._clients):
-            task.cancel()
-        await asyncio.gather(*self._clients, return_exceptions=True)
+        await cancel_and_wait(*self._clients)
         await self._server.wait_closed()
         self._server = None
         with contextlib.suppress(FileNotFoundError):
@@ -91,7 +90,8 @@ class ControlSocket:
             raise ControlSocketError(f"{self.path} exists and is not a socket; move it away or "
                                      f"set service.control_socket to another path")
         try:
-            _, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(self.path)), 1.0)
+            async with asyncio.timeout(1.0):
+                _, writer = await asyncio.open_unix_connection(str(self.path))
         except (ConnectionRefusedError, FileNotFoundError):
             self._log.info("removing a stale control socket", path=str(self.path))
             with contextlib.suppress(FileNotFoundError):
@@ -118,13 +118,15 @@ class ControlSocket:
         finally:
             writer.close()
             with contextlib.suppress(OSError, TimeoutError):
-                await asyncio.wait_for(writer.wait_closed(), self.write_timeout_s)
+                async with asyncio.timeout(self.write_timeout_s):
+                    await writer.wait_closed()
             self._clients.discard(task)  # only now: close() waits for this task to end
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         while True:
             try:
-                line = await asyncio.wait_for(reader.readuntil(b"\n"), self.idle_timeout_s)
+                async with asyncio.timeout(self.idle_timeout_s):
+                    line = await reader.readuntil(b"\n")
             except asyncio.LimitOverrunError:
                 await self._send(writer, {"ok": False, "error": f"request longer than "
                                           f"{MAX_REQUEST} bytes without a newline; dropped"})
@@ -137,7 +139,8 @@ class ControlSocket:
 
     async def _send(self, writer: asyncio.StreamWriter, answer: dict[str, Any]) -> None:
         writer.write(json.dumps(answer, default=str).encode() + b"\n")
-        await asyncio.wait_for(writer.drain(), self.write_timeout_s)
+        async with asyncio.timeout(self.write_timeout_s):
+            await writer.drain()
 
     def answer(self, line: bytes) -> dict[str, Any]:
         """One request line's answer (never raises: every failure is an ok false answer)."""

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.aio import wait_set
 from cellctl.asbuilt.live import LiveFusion
 from cellctl.asbuilt.next_layer import LayerScales
 from cellctl.capture.service import CaptureService
@@ -354,16 +355,19 @@ class CellDaemon:
         if self.actuator is not None and self.control is not None:
             a = self.actuator
             try:
-                await asyncio.wait_for(a.connect(), START_TIMEOUT_S)
+                async with asyncio.timeout(START_TIMEOUT_S):
+                    await a.connect()
                 self._started.append("actuator")
-                await asyncio.wait_for(a.go_safe(), START_TIMEOUT_S)
+                async with asyncio.timeout(START_TIMEOUT_S):
+                    await a.go_safe()
             except (ActuatorError, OSError, TimeoutError) as exc:
                 detail = str(exc) if isinstance(exc, ActuatorError) else (
                     f"{a.info.address}: {type(exc).__name__} {exc}".strip())
                 raise StartupError("ACTUATOR_UNAVAILABLE", "flow actuator", detail) from None
         if self.capture is not None:
             try:
-                await asyncio.wait_for(self.capture.start(), START_TIMEOUT_S)
+                async with asyncio.timeout(START_TIMEOUT_S):
+                    await self.capture.start()
                 self._started.append("camera")
             except (CameraError, TimeoutError) as exc:
                 raise StartupError("CAMERA_UNAVAILABLE", "depth camera",
@@ -415,9 +419,8 @@ class CellDaemon:
             if self.link.serving:
                 self._feed_watchdog(time.monotonic())
             self._flush_faults(time.monotonic())
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), 0.5 if self.opcua is None
-                                       else min(0.5, self.settings.opcua.update_s))
+            await wait_set(stop, 0.5 if self.opcua is None
+                           else min(0.5, self.settings.opcua.update_s))
 
     async def shutdown(self) -> None:
         """The safe value, then the store, then the devices. Safe to call twice."""
@@ -448,7 +451,8 @@ class CellDaemon:
             await self.link.close()
         if self.actuator is not None and "actuator" in self._started:
             with contextlib.suppress(ActuatorError, OSError, TimeoutError):
-                await asyncio.wait_for(self.actuator.close(), 2.0)
+                async with asyncio.timeout(2.0):
+                    await self.actuator.close()
         if self.store is not None:
             self.store.finish()
         log.info("daemon_stopped", **self.link.metrics.snapshot())

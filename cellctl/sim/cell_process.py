@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
+from cellctl.aio import cancel_and_wait
 from cellctl.config.schema import Settings
 from cellctl.link.motion import Trajectory
 from cellctl.log import configure_logging, get_logger
@@ -209,6 +210,8 @@ class CellPeers:
 
 # --- the cell's side -------------------------------------------------------------------------
 
+_LOOP: list[asyncio.AbstractEventLoop] = []  # the cell's running loop, once it runs
+
 def _write_stacks(signum: int, frame: Any) -> None:
     """Every thread's stack on stderr: the daemon's side asks on a hang (SIGUSR1). A Python
     handler, run by the main thread between bytecodes (a blocking call returns EINTR for it),
@@ -221,6 +224,14 @@ def _write_stacks(signum: int, frame: Any) -> None:
     for ident, top in sys._current_frames().items():
         out.append(f"thread {names.get(ident, ident)}:")
         out.extend(line.rstrip("\n") for line in traceback.format_stack(top))
+    # a hang in the loop shows its thread idle in select: what each task awaits is the news
+    loop = _LOOP[0] if _LOOP else None
+    tasks = asyncio.all_tasks(loop) if loop is not None and not loop.is_closed() else set()
+    out.append(f"the cell's asyncio tasks ({len(tasks)}), each where it waits:")
+    for task in sorted(tasks, key=lambda t: t.get_name()):
+        out.append(f"task {task.get_name()}:")
+        for frame in task.get_stack():
+            out.extend(line.rstrip("\n") for line in traceback.format_stack(frame, limit=1))
     print("\n".join(out), file=sys.stderr, flush=True)
 
 
@@ -263,6 +274,7 @@ async def _beat(status: CellStatus) -> None:
 
 async def _cell(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
                 scenario: str, time_scale: float, ring: FrameRing) -> None:
+    _LOOP[:] = [asyncio.get_running_loop()]  # for _write_stacks
     beat = asyncio.create_task(_beat(status), name="beat")
     try:
         await _run(ctl, frames, status, settings, scenario, time_scale, ring)
@@ -329,9 +341,8 @@ async def _run(ctl: Connection, frames: Connection, status: CellStatus, settings
         await told  # ("stop",): the daemon has shut down
         status.enter("stopping the robot and the process")
         stop.set()
-        for task in (robot_run, job_done):
-            task.cancel()
-        await asyncio.gather(robot_run, job_done, *peers, return_exceptions=True)
+        await cancel_and_wait(robot_run, job_done)
+        await asyncio.gather(*peers, return_exceptions=True)  # they end on `stop`
         status.enter("sending what was laid")
         for bead_id, pieces in scene.painted().items():  # what the camera saw laid
             if bead_id in process.beads:
