@@ -5,9 +5,12 @@ For each camera model (`camera.fake.sensor`: model, stereo):
 1. uncalibrated: `cellctl simulate nominal`;
 2. calibrated as a cell engineer does it: reference beads through that camera (`cellctl fake
    reference-beads --walls 6`: 12 single beads of the cell's material on the bare plate, seed
-   7, and 6 two-layer single-bead walls, seed 8), then `cellctl calibrate beads` on them
-   (offset + gain on the plate beads, the cross-section family chosen, the camera's smear
-   chosen on the walls), then `cellctl simulate nominal --config CAL.yaml`.
+   7, 6 two-layer single-bead walls, seed 8, and a frame of the bare plate), then `cellctl
+   calibrate plane` on the plate (the camera's plate where the path puts it: the layer-to-layer
+   correction compares absolute tops), `cellctl calibrate beads --config PLANE.yaml` on the
+   beads (offset + gain on the plate beads, the cross-section family chosen, the camera's
+   smear chosen on the walls), then `cellctl simulate nominal --config PLANE.yaml --config
+   CAL.yaml`.
 3. the stereo camera once more with the baseline across the beads (`camera.mount.rotation_deg
    [0, 0, 180]`, the simulated mount until session 18), calibrated the same way: reported
    beside the targets, not checked (docs/capture.md: why the simulated mount runs the
@@ -16,7 +19,10 @@ Each run is scored on its run database as the report does (report.summary.laid_s
 every ok slice of a laid bead, from a bead width after its start to a bead width before its
 end, measured minus laid width. Targets (issue 13): per layer, mean within +-0.1 mm, RMS <=
 0.15 mm. The bead ends that window leaves out are scored beside it: the ok slices within a
-bead width of an end, against the laid width there (issue 14: within 0.2 mm).
+bead width of an end, against the laid width there (issue 14: within 0.2 mm). Beside them,
+reported: what the loop laid against the job's target, per layer (every 0.5 mm from half a
+bead width after a bead's start to half a bead width before its end, as the simulated cell
+scores itself): the flow control's outcome through that camera.
 Run: .venv/bin/python benchmarks/sim_cell_calibrated.py [--sensors model,stereo]
 (about 4 minutes: each job in real time)
 """
@@ -27,6 +33,7 @@ import argparse
 import asyncio
 import contextlib
 import io
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -37,10 +44,12 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
+from cellctl.cli import main as cli_main  # noqa: E402
 from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
 from cellctl.evaluation.reference_beads import (  # noqa: E402
+    PLATE_FRAME,
     reference_beads,
     reference_walls,
     write_reference,
@@ -60,10 +69,27 @@ def overrides(sensor: str, sets: tuple[str, ...] | list[str] = ()) -> list[str]:
     return [f"camera.fake.sensor={sensor}", "logging.level=error", *sets]
 
 
-def run(settings, db: Path) -> tuple[list, np.ndarray]:
-    """The nominal job; its per-layer laid summaries and its end-slice errors."""
+def run(settings, db: Path) -> tuple[list, np.ndarray, dict[int, tuple[float, float]]]:
+    """The nominal job; its per-layer laid summaries, its end-slice errors, and per layer the
+    laid width's mean and RMS against the target."""
     result = asyncio.run(simulate(settings, "nominal", db_path=db))
-    return laid_summaries(load_run(db, result.run_id)), result.end_slice_errors_mm
+    data = load_run(db, result.run_id)
+    return laid_summaries(data), result.end_slice_errors_mm, laid_against_target(data)
+
+
+def laid_against_target(data) -> dict[int, tuple[float, float]]:
+    """Per layer: laid width minus target, mean and RMS, over each bead from half its width
+    after its start to half its width before its end (cellctl.sim.cell's window)."""
+    errors: dict[int, list[np.ndarray]] = {}
+    for bead in data.beads:
+        laid, w = data.laid.get(bead["bead_id"]), bead["target_width_mm"]
+        if laid is None or w is None or len(laid["s_mm"]) < 2:
+            continue
+        s = laid["s_mm"]
+        keep = (s >= 0.5 * w) & (s <= s[-1] - 0.5 * w)
+        errors.setdefault(bead["layer"], []).append(laid["width_mm"][keep] - w)
+    return {layer: (float(np.mean(e := np.concatenate(parts))), float(np.sqrt(np.mean(e * e))))
+            for layer, parts in sorted(errors.items())}
 
 
 def write_references(settings, out_dir: Path) -> Path:
@@ -83,19 +109,38 @@ def calibrate_on(reference: Path, cal: Path, settings) -> str:
     return printed.getvalue()
 
 
-def calibrate(sensor: str, tmp: Path, sets: tuple[str, ...] = (), label: str = "") -> Path:
-    """The user's calibration through this camera (with `sets` over the defaults): CAL.yaml's
-    path."""
+def level_on(plate: Path, out: Path, sets: list[str]) -> float:
+    """`cellctl calibrate plane PLATE --out OUT` with these --set values; the offset it found
+    (mm, through no correction)."""
+    printed = io.StringIO()
+    argv = ["calibrate", "plane", str(plate), "--out", str(out)]
+    with contextlib.redirect_stdout(printed):
+        rc = cli_main(argv + [a for v in sets for a in ("--set", v)])
+    found = re.search(r"offset ([-+0-9.]+) mm", printed.getvalue())
+    if rc != 0 or found is None:
+        raise SystemExit(f"cellctl calibrate plane failed: exit {rc}\n{printed.getvalue()}")
+    return float(found.group(1))
+
+
+def calibrate(sensor: str, tmp: Path, sets: tuple[str, ...] = (), label: str = ""
+              ) -> list[Path]:
+    """The user's calibration through this camera (with `sets` over the defaults): the
+    fragments to apply after the cell's configuration, PLANE.yaml and CAL.yaml."""
     settings = load_settings(None, overrides(sensor, sets))
+    reference = write_references(settings, tmp / f"ref-{sensor}{label}")
+    plane = tmp / f"plane-{sensor}{label}.yaml"
+    offset = level_on(reference.parent / PLATE_FRAME, plane, overrides(sensor, sets))
     cal = tmp / f"cal-{sensor}{label}.yaml"
-    calibrate_on(write_references(settings, tmp / f"ref-{sensor}{label}"), cal, settings)
+    calibrate_on(reference, cal, load_settings([default_config_path(), plane],
+                                               overrides(sensor, sets)))
     made = yaml.safe_load(cal.read_text())["profiler"]  # what it wrote, not what it printed
     w, a = made["sensor"]["width"], made["sensor"]["area"]
-    print(f"  {sensor}{label}: calibrated on 12 reference beads and {WALLS} two-layer walls, "
+    print(f"  {sensor}{label}: the bare plate read {offset:+.4f} mm (camera.plane_correction "
+          f"takes it out); calibrated on 12 reference beads and {WALLS} two-layer walls, "
           f"profiler.shape {made['shape']}; width {w['offset_mm']:+.4f} mm + {w['gain']:.4f} x "
           f"measured, area {a['offset_mm2']:+.4f} mm^2 + {a['gain']:.4f} x measured, smear_px "
           f"{made['sensor']['smear_px']:g} (the walls' choice)")
-    return cal
+    return [plane, cal]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,27 +158,28 @@ def main(argv: list[str] | None = None) -> int:
         for sensor in args.sensors.split(","):
             cal = calibrate(sensor, tmp)
             for label, paths in (("uncalibrated", [default_config_path()]),
-                                 ("calibrated", [default_config_path(), cal])):
+                                 ("calibrated", [default_config_path(), *cal])):
                 settings = load_settings(paths, overrides(sensor))
-                layers, ends = run(settings, tmp / f"{sensor}-{label}.sqlite")
-                rows.append((sensor, label, label == "calibrated", layers, ends))
+                rows.append((sensor, label, label == "calibrated",
+                             *run(settings, tmp / f"{sensor}-{label}.sqlite")))
         if args.across and "stereo" in args.sensors.split(","):
             cal = calibrate("stereo", tmp, (ACROSS,), " across")
-            settings = load_settings([default_config_path(), cal], overrides("stereo", (ACROSS,)))
-            layers, ends = run(settings, tmp / "stereo-across.sqlite")
-            rows.append(("stereo, baseline across", "calibrated (not a target)", False, layers,
-                         ends))
+            settings = load_settings([default_config_path(), *cal],
+                                     overrides("stereo", (ACROSS,)))
+            rows.append(("stereo, baseline across", "calibrated (not a target)", False,
+                         *run(settings, tmp / "stereo-across.sqlite")))
     print("| camera | calibration | layer | slices | width mean / RMS mm | height mean / RMS mm "
-          "| end slices > 0.2 mm / worst mm |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for sensor, label, _, layers, ends in rows:
+          "| end slices > 0.2 mm / worst mm | laid - target width mean / RMS mm |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for sensor, label, _, layers, ends, laid in rows:
         off = int(np.sum(np.abs(ends) > 0.2))
         end = f"{off} of {ends.size} / {np.max(np.abs(ends)):.2f}" if ends.size else "none"
         for s in layers:
+            to_target = laid.get(s.layer, (np.nan, np.nan))
             print(f"| {sensor} | {label} | {s.layer} | {s.slices} | {s.width_mean_mm:+.3f} / "
                   f"{s.width_rms_mm:.3f} | {s.height_mean_mm:+.3f} / {s.height_rms_mm:.3f} | "
-                  f"{end} |")
-    for sensor, _, checked, layers, _ in rows:
+                  f"{end} | {to_target[0]:+.3f} / {to_target[1]:.3f} |")
+    for sensor, _, checked, layers, _, _ in rows:
         if not checked:  # uncalibrated, and the across mount: reported
             continue
         for s in layers:

@@ -176,6 +176,19 @@ CATALOGUE: dict[str, FaultSpec] = {
         "No frame within camera.read_timeout_s: a USB stall, the camera busy, a loose cable.",
         "If it repeats, check the camera's cable and USB port; measuring resumes by itself "
         "when frames come (the marks in between are recorded as gaps)."),
+    "CAMERA_PLATE_OFFSET": FaultSpec(
+        "warning", "The camera sees the plate off where the path puts it; later layers will "
+        "be laid off.",
+        "Layer 0's slices measure the plate beside each bead, and their median is more than "
+        "camera.plate_tolerance_mm from the plate the path implies (the nozzle's z less the "
+        "bead's target height). The layer-to-layer correction compares each layer's measured "
+        "top with the path, so it reads every layer that much off. Causes: the camera's depth "
+        "bias at its stand-off, an error in z of camera.mount, a camera.plane_correction made "
+        "for another mount or plate, or a work object taught high or low.",
+        "Take a frame of the bare plate from the print pose (`cellctl record`) and run "
+        "`cellctl calibrate plane FRAME.npz --out PLANE.yaml`, then start with --config "
+        "PLANE.yaml. If the camera is right and the plate is not where the work object says, "
+        "teach the work object again instead."),
     "CAPTURE_GAP": FaultSpec(
         "warning", "Part of a bead was not measured; the gap is recorded with its length.",
         "No frame saw the slice marks while they were in the capture window: frames dropped, "

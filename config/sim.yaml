@@ -84,6 +84,10 @@ camera:
     - [0.0, 1.0, 0.0, 0.0]
     - [0.0, 0.0, 1.0, 0.0]
     - [0.0, 0.0, 0.0, 1.0]
+  # Layer 0's slices see the plate beside each bead; further than this (mm) from where the
+  # robot's path puts it, CAMERA_PLATE_OFFSET says to run `cellctl calibrate plane` (the
+  # layer-to-layer correction reads every layer that much off). 0: not checked.
+  plate_tolerance_mm: 0.02
 
 capture:
   spacing_mm: 2.5             # one slice at every 2.5 mm of arc length along a bead

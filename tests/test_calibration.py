@@ -14,6 +14,7 @@ import pytest
 
 from cellctl.calibration import fit_substrate_plane, levelling_transform, rotation_to_z
 from cellctl.cli import main
+from cellctl.config import load_settings
 from cellctl.inputs import load_frame
 from cellctl.profiler.frame import deproject
 
@@ -267,3 +268,30 @@ def test_cli_rejects_bad_threshold(frame_path: Path, capsys: pytest.CaptureFixtu
         main(["calibrate", "plane", str(frame_path), "--threshold-mm", "-1"])
     assert exc.value.code == 2
     assert "positive number of millimetres" in capsys.readouterr().err
+
+
+def test_cli_out_writes_a_fragment_that_applies_with_config(
+    frame_path: Path, world_points: np.ndarray, tmp_path: Path,
+    capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "plane.yaml"
+    assert main(["calibrate", "plane", str(frame_path), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"# wrote {out}" in printed
+    applied = load_settings([out], [])  # as `--config plane.yaml` loads it
+    assert np.allclose(applied.camera.plane_correction, printed_matrix(printed))
+    z = apply(np.asarray(applied.camera.plane_correction), world_points)[:, 2]
+    assert np.sqrt(np.mean(z**2)) < 0.15e-3
+
+
+def test_cli_out_is_not_written_without_a_plane_or_where_it_cannot_be(
+    tmp_path: Path, frame_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    depth = np.random.default_rng(0).uniform(0.10, 0.20, (120, 212)).astype(np.float32)
+    noise = write_frame(tmp_path / "noise.npz", depth)
+    out = tmp_path / "plane.yaml"
+    assert main(["calibrate", "plane", str(noise), "--out", str(out)]) == 1
+    assert not out.exists()
+    blocked = tmp_path / "missing-dir" / "plane.yaml"
+    assert main(["calibrate", "plane", str(frame_path), "--out", str(blocked)]) == 2
+    assert "cannot write" in capsys.readouterr().err and not blocked.parent.exists()

@@ -4,6 +4,7 @@ calibration made from them (cellctl.evaluation.reference_beads)."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -98,3 +99,24 @@ def test_two_layer_walls_choose_the_cameras_smear(tmp_path, capsys):
     alone = yaml.safe_load(plate_only.read_text())["profiler"]["sensor"]
     assert alone["smear_px"] == 0.5
     assert alone["width"] == made["width"] and alone["height"] == made["height"]
+
+
+def test_the_plate_frame_finds_what_the_mount_got_wrong(tmp_path, capsys):
+    """plate.npz beside the beads is the bare plate from the print pose: `cellctl calibrate
+    plane` on it finds a camera sitting 0.1 mm off its calibrated mount, and through the
+    correction it writes the plate reads level."""
+    ref, plane = tmp_path / "ref", tmp_path / "plane.yaml"
+    mount_error = ["--set", "camera.fake.mount_error_mm=[0, 0, 0.1]"]
+    assert main(["fake", "reference-beads", "--out", str(ref), "--count", "3",
+                 *mount_error]) == 0
+    said = capsys.readouterr().out
+    assert f"cellctl calibrate plane {ref / 'plate.npz'} --out PLANE.yaml" in said
+    assert "plate.npz" in (ref / "REFERENCE.yaml").read_text()  # named in its header only
+    assert "plate" not in str(yaml.safe_load((ref / "REFERENCE.yaml").read_text())["beads"])
+
+    def offset(*extra) -> float:
+        assert main(["calibrate", "plane", str(ref / "plate.npz"), *extra]) == 0
+        return float(re.search(r"offset ([-+0-9.]+) mm", capsys.readouterr().out).group(1))
+
+    assert abs(offset("--out", str(plane))) == pytest.approx(0.1, abs=0.01)
+    assert offset("--config", str(plane)) == pytest.approx(0.0, abs=0.003)

@@ -22,6 +22,7 @@ from cellctl.asbuilt.grid import LayerGrid
 from cellctl.asbuilt.live import LiveFusion
 from cellctl.asbuilt.worker import START_TIMEOUT_S
 from cellctl.capture.pipeline import CapturePipeline
+from cellctl.capture.plate_level import PlateLevel, PlateOffset
 from cellctl.capture.pump import CameraPump
 from cellctl.capture.recording import RecordingWriter
 from cellctl.capture.scheduler import FrameVerdict
@@ -31,7 +32,7 @@ from cellctl.config.schema import Settings
 from cellctl.faults import FaultLog
 from cellctl.link.motion import Trajectory
 from cellctl.link.pose_buffer import PoseBuffer, PoseSample
-from cellctl.link.protocol import Message
+from cellctl.link.protocol import JobStart, Message
 from cellctl.log import get_logger
 from cellctl.store import RunStore
 from devices.camera import CameraError, CameraFrame, DepthCamera
@@ -78,12 +79,18 @@ class CaptureService:
         self.fusion = LiveFusion(settings.asbuilt, buffer) if settings.asbuilt.enabled else None
         self.design: Trajectory | None = None  # the part as designed: the maps' planned surface
         self.maps: dict[int, LayerGrid] = {}  # the as-built maps, once closed
+        # the plate as layer 0's slices see it, against the path (CAMERA_PLATE_OFFSET)
+        self.plate = PlateLevel() if settings.camera.plate_tolerance_mm > 0 else None
+        self.plate_offset: PlateOffset | None = None  # this job's, once measured
 
     # --- link callbacks (the link's reader calls these, in the loop) -----------------------
 
     def on_robot_event(self, msg: Message) -> None:
         if self.recorder is not None:
             self.recorder.event(msg)
+        if self.plate is not None and isinstance(msg, JobStart):
+            self.plate.reset()
+            self.plate_offset = None
         if self.fusion is not None:
             self.fusion.on_event(msg)
         if self.pipeline is not None:
@@ -133,6 +140,27 @@ class CaptureService:
             self.faults.raise_fault("CAPTURE_GAP", f"bead {record['bead_id']}: "
                                     f"{record['marks']} mark(s) from s = {record['s_from_mm']} mm "
                                     f"not measured ({record['reason']})", "recorded as a gap")
+        elif self.plate is not None and (level := self.plate.observe(record)) is not None:
+            self._plate_measured(level)
+
+    def _plate_measured(self, level: PlateOffset) -> None:
+        self.plate_offset = level
+        tolerance = self.settings.camera.plate_tolerance_mm
+        log.info("plate_level", offset_mm=level.offset_mm, scatter_mm=level.scatter_mm,
+                 slices=level.slices, tolerance_mm=tolerance)
+        if not level.beyond(tolerance):
+            return
+        c = self.settings.control
+        effect = (f", and the layer-to-layer correction lays the next with "
+                  f"{level.next_layer_section():.3f}x the section for it"
+                  if c.enabled and c.layer_to_layer else "")
+        self.faults.raise_fault(
+            "CAMERA_PLATE_OFFSET",
+            f"layer 0's slices see the plate {level.offset_mm:+.3f} mm from the path's (median "
+            f"of {level.slices}, scatter {level.scatter_mm:.3f} mm; allowed +-{tolerance:g} "
+            f"mm): each layer reads {abs(level.offset_mm):.3f} mm "
+            f"{'low' if level.offset_mm < 0 else 'high'}{effect}",
+            "measuring and control go on; the offset is in the log as plate_level")
 
     async def run(self, stop: asyncio.Event) -> None:
         """Take frames until `stop` is set or the camera fails."""

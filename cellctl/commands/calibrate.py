@@ -13,6 +13,7 @@ import sys
 import numpy as np
 
 from cellctl.bead_calibration import CANDIDATE_SHAPES, DEFAULT_TERMS
+from cellctl.commands.fragment import write_fragment
 from cellctl.config import Settings
 from cellctl.inputs import InputError, load_frame
 from cellctl.profiler.frame import deproject
@@ -25,11 +26,15 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
     plane = kinds.add_parser(
         "plane", parents=[parent], help="fit the substrate plane and print camera.plane_correction",
         description="Fit the substrate plane (RANSAC) in a depth frame of bare substrate and "
-        "print the camera.plane_correction that makes it z = 0. Exit 1 if no plane is found, "
-        "2 if the frame cannot be read.")
+        "print the camera.plane_correction that makes it z = 0 (with --out, also write it as a "
+        "configuration fragment). Exit 1 if no plane is found, 2 if the frame cannot be read "
+        "or the fragment cannot be written.")
     plane.add_argument("frame", metavar="FRAME.npz", help="a depth frame of bare substrate")
     plane.add_argument("--threshold-mm", type=_positive_float, default=0.5, metavar="MM",
                        help="largest distance of a substrate point from the plane (default 0.5)")
+    plane.add_argument("--out", metavar="PLANE.yaml",
+                       help="also write the correction as a configuration fragment, to apply "
+                       "with --config (written only if a plane was found)")
     plane.set_defaults(handler=run)
     beads = kinds.add_parser(
         "beads", parents=[parent], help="fit profiler.sensor from hand-measured reference beads",
@@ -83,9 +88,17 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
           f"rms {fit.rms_mm:.3f} mm")
     print(f"#   tilt {fit.tilt_deg:.4f} deg, offset {round(fit.offset_mm, 4) + 0.0:+.4f} mm "
           "(through the current plane_correction)")
-    print("# paste into the cell configuration (replaces the current value):")
-    print(correction_yaml(fit.correction @ current))
-    return 0
+    block = correction_yaml(fit.correction @ current)
+    if args.out is None:
+        print("# paste into the cell configuration (replaces the current value):")
+        print(block)
+        return 0
+    print(block)
+    return write_fragment(args.out, (
+        f"# cellctl calibrate plane {args.frame}: tilt {fit.tilt_deg:.4f} deg, offset "
+        f"{round(fit.offset_mm, 4) + 0.0:+.4f} mm through the correction it replaces\n"
+        "# apply with --config (after the cell's configuration)\n" + block + "\n"),
+        "calibrate plane")
 
 
 def _to_world(points_cam: np.ndarray, transform: np.ndarray) -> np.ndarray:

@@ -3,12 +3,10 @@ hand-measured beads, the fit printed bead by bead, the fragment written only if 
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from cellctl.bead_calibration import (
     CANDIDATE_SHAPES,
@@ -20,8 +18,8 @@ from cellctl.bead_calibration import (
     read_reference,
     residuals,
 )
-from cellctl.config import ConfigError, Settings
-from cellctl.config.loader import settings_from_data
+from cellctl.commands.fragment import write_fragment
+from cellctl.config import Settings
 from cellctl.profiler.sensor import SensorParams
 
 
@@ -41,21 +39,7 @@ def calibrate_beads(reference: str | Path, out: str | Path, settings: Settings,
         f"cellctl calibrate beads {reference}: fitted on {len(best.beads)} beads",
         f"width residual RMS {rms[0]:.3f} -> {rms[2]:.3f} mm, height {rms[1]:.3f} -> "
         f"{rms[3]:.3f} mm; apply with --config (after the cell's configuration)"])
-    try:  # the fragment must load as the configuration it is meant to be
-        settings_from_data(yaml.safe_load(text), source=str(out))
-    except ConfigError as exc:  # pragma: no cover - SensorTerms already validated the fit
-        print(f"cellctl: calibrate beads: {exc}; nothing written", file=sys.stderr)
-        return 2
-    out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, out)
-    except OSError as exc:
-        print(f"cellctl: calibrate beads: cannot write {out}: {exc.strerror}", file=sys.stderr)
-        return 2
-    print(f"# wrote {out}")
-    return 0
+    return write_fragment(out, text, "calibrate beads")
 
 
 def _report(reference: str | Path, best: Fit, tried: list, terms: tuple[str, ...]

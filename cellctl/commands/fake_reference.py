@@ -8,10 +8,14 @@ model or stereo, `--set` to choose), and REFERENCE.yaml with each bead's width a
 laid, as calipers would read them. Then:
 
     cellctl fake reference-beads --out ref/
-    cellctl calibrate beads ref/REFERENCE.yaml --out CAL.yaml
-    cellctl simulate --config CAL.yaml
+    cellctl calibrate plane ref/plate.npz --out PLANE.yaml
+    cellctl calibrate beads ref/REFERENCE.yaml --config PLANE.yaml --out CAL.yaml
+    cellctl simulate --config PLANE.yaml --config CAL.yaml
 
-(cellctl.evaluation.reference_beads; benchmarks/sim_cell_calibrated.py runs the three.)
+ref/plate.npz is a frame of the bare plate from the print pose: the plane calibration puts
+the plate where the robot's path does, which the layer-to-layer correction needs (the
+simulated D405 reads it 0.03 mm low without it). (cellctl.evaluation.reference_beads;
+benchmarks/sim_cell_calibrated.py runs the four.)
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ def register_reference(fake_sub: argparse._SubParsersAction, parent: argparse.Ar
 
 def run_reference(args: argparse.Namespace, settings: Settings) -> int:
     from cellctl.evaluation.reference_beads import (
+        PLATE_FRAME,
         reference_beads,
         reference_walls,
         write_reference,
@@ -68,5 +73,8 @@ def run_reference(args: argparse.Namespace, settings: Settings) -> int:
     print(f"# wrote {args.count} reference beads and {args.walls} walls "
           f"({settings.camera.model}, camera.fake.sensor: {settings.camera.fake.sensor}) and "
           f"{path}")
-    print(f"# next: cellctl calibrate beads {path} --out CAL.yaml")
+    plate = path.parent / PLATE_FRAME
+    print(f"# and {plate}, the bare plate")
+    print(f"# next: cellctl calibrate plane {plate} --out PLANE.yaml")
+    print(f"#       cellctl calibrate beads {path} --config PLANE.yaml --out CAL.yaml")
     return 0

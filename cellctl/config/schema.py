@@ -159,6 +159,12 @@ class CameraSection(_Section):
         description="rigid 4x4 applied after T_world_camera so z=0 is the substrate "
         "(printed by `cellctl calibrate plane`)",
     )
+    plate_tolerance_mm: float = Field(
+        0.02, ge=0.0, le=5.0,
+        description="layer 0's slices see the plate beside each bead; when their median is "
+        "further than this from the plate the robot's path implies, CAMERA_PLATE_OFFSET says "
+        "to run `cellctl calibrate plane` (the layer-to-layer correction reads every layer "
+        "that much off). 0: not checked")
 
     @model_validator(mode="after")
     def _stereo_is_a_d405(self) -> CameraSection:

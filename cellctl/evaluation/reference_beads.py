@@ -11,10 +11,11 @@ or the stereo pair, at the configured mount) with the tool at the job's layer he
 "measured" as calipers would: the width and crest height the bead was painted with, and its
 section's area as weighing a length of it would give.
 
-`write_reference` writes one .npz per bead (what `cellctl profile` reads) and REFERENCE.yaml
-beside them: `cellctl fake reference-beads --out DIR`, then `cellctl calibrate beads
-DIR/REFERENCE.yaml --out CAL.yaml`, then `cellctl simulate --config CAL.yaml`
-(benchmarks/sim_cell_calibrated.py does all three).
+`write_reference` writes one .npz per bead (what `cellctl profile` reads), a frame of the
+bare plate (plate.npz) and REFERENCE.yaml beside them: `cellctl fake reference-beads --out
+DIR`, then `cellctl calibrate plane DIR/plate.npz --out PLANE.yaml`, `cellctl calibrate beads
+DIR/REFERENCE.yaml --config PLANE.yaml --out CAL.yaml`, and `cellctl simulate --config
+PLANE.yaml --config CAL.yaml` (benchmarks/sim_cell_calibrated.py does all four).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from cellctl.physics.heightmap import HeightMap, deposit_bead
 from cellctl.physics.process import AREA_FACTOR
 from devices.fake_camera import footprint_margin_mm
 from devices.fake_sensor import FrameSensor, fake_intrinsics, frame_sensor_for
-from devices.mount import CameraMount
+from devices.mount import CameraMount, tool_camera_transform
 
 # the simulated cell's material and print height (cellctl.sim.scenarios.cell_job: 6 x 2 mm beads,
 # layers of 2 mm); reference beads span what the cell lays, and some more either way
@@ -41,6 +42,8 @@ WIDTH_MM = (4.5, 8.0)
 ASPECT = (2.4, 3.6)  # width / height (the process lays 3)
 STAND_OFF_MM = 2.0
 RASTER_MM = 0.1
+PLATE_FRAME = "plate.npz"  # the bare plate beside the beads' frames
+PLATE_SEED = 11  # its patch of the plate and its noise
 
 
 @dataclass(frozen=True)
@@ -106,17 +109,40 @@ def render_reference(camera: CameraSection, bead: ReferenceCase,
     deposit_bead(hm, path, 0.0, 2.0 * reach, base, bead.width_mm, bead.height_mm, SHAPE)
     T = CameraMount(camera).uncorrected(np.array([x0, y0, base + STAND_OFF_MM]), TOOL_DOWN)
     sensor = sensor or frame_sensor_for(camera)
-    return sensor.frame(hm, T, rng), T, sensor.depth_scale_m
+    return sensor.frame(hm, T @ _as_built(camera), rng), T, sensor.depth_scale_m
+
+
+def _as_built(camera: CameraSection) -> np.ndarray:
+    """The camera as it really sits against camera.mount (camera.fake.mount_error_*): the
+    frames are taken from there, and carry the mount the cell believes, as the cell's own
+    camera does (devices/fake_camera.py)."""
+    return tool_camera_transform(camera.fake.mount_error_mm, camera.fake.mount_error_deg)
+
+
+def render_plate(camera: CameraSection, seed: int = PLATE_SEED,
+                 sensor: FrameSensor | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """(depth uint16, T_world_camera, depth scale) of the bare plate, the tool at the print
+    height pointing down: the frame `cellctl calibrate plane` levels the camera on."""
+    rng = np.random.default_rng(seed)
+    x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))
+    reach = footprint_margin_mm(camera)
+    hm = HeightMap.empty((x0 - reach, x0 + reach), (y0 - reach, y0 + reach), RASTER_MM)
+    T = CameraMount(camera).uncorrected(np.array([x0, y0, STAND_OFF_MM]), TOOL_DOWN)
+    sensor = sensor or frame_sensor_for(camera)
+    return sensor.frame(hm, T @ _as_built(camera), rng), T, sensor.depth_scale_m
 
 
 def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: str | Path
                     ) -> Path:
-    """One frame per bead (bead01.npz, ...) and REFERENCE.yaml in `out_dir`; returns the
-    YAML's path."""
+    """One frame per bead (bead01.npz, ...), a frame of the bare plate (plate.npz, for
+    `cellctl calibrate plane`) and REFERENCE.yaml in `out_dir`; returns the YAML's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     entries = []
     sensor, K = frame_sensor_for(camera), fake_intrinsics(camera)
+    depth, T, scale = render_plate(camera, sensor=sensor)
+    write_frame_npz(out / PLATE_FRAME, depth, K, T, depth_scale=scale,
+                    travel_dir=np.array([0.0, 1.0]))
     for i, bead in enumerate(beads, 1):
         depth, T, scale = render_reference(camera, bead, sensor)
         name = f"bead{i:02d}.npz"
@@ -130,7 +156,8 @@ def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: 
         entries.append(entry)
     path = out / "REFERENCE.yaml"
     header = (f"# reference beads through the simulated cell's camera ({camera.model}, "
-              f"camera.fake.sensor: {camera.fake.sensor}); width and height as laid\n")
+              f"camera.fake.sensor: {camera.fake.sensor}); width and height as laid\n"
+              f"# {PLATE_FRAME} beside them is the bare plate, for `cellctl calibrate plane`\n")
     path.write_text(header + yaml.safe_dump({"beads": entries}, sort_keys=False),
                     encoding="utf-8")
     return path

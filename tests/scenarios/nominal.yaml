@@ -12,7 +12,8 @@ expect:
   # machine, 2.2 mm before it (the valve's lag and the hose's delay along the first 6 mm)
   width_start_max_mm: 0.6
   width_end_max_mm: 0.3
-  faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT, CAMERA_FAILED]
+  faults_absent: [ACTUATOR_FAILED, CONTROL_STALE, CONTROL_LINK_LOST, CAMERA_TIMEOUT, CAMERA_FAILED,
+                  CAMERA_PLATE_OFFSET]  # the model camera sees the plate 0.007 mm off
   # only the first tick of each bead starts from the safe value: ~0.1 s over the 10 beads on
   # an idle machine, 0.39 s seen beside the hog; a bead laid at the safe value costs 2 s
   safe_while_laying_max_s: 1.0
