@@ -24,7 +24,7 @@ reported: what the loop laid against the job's target, per layer (every 0.5 mm f
 bead width after a bead's start to half a bead width before its end, as the simulated cell
 scores itself): the flow control's outcome through that camera.
 Run: .venv/bin/python benchmarks/sim_cell_calibrated.py [--sensors model,stereo]
-(about 4 minutes: each job in real time)
+(about 6 minutes, 5 with --no-across: each job in real time)
 """
 
 from __future__ import annotations
