@@ -212,6 +212,7 @@ class CellPeers:
 
 _LOOP: list[asyncio.AbstractEventLoop] = []  # the cell's running loop, once it runs
 
+
 def _write_stacks(signum: int, frame: Any) -> None:
     """Every thread's stack on stderr: the daemon's side asks on a hang (SIGUSR1). A Python
     handler, run by the main thread between bytecodes (a blocking call returns EINTR for it),
