@@ -5,8 +5,9 @@ with the nozzle path: an absolute z, not a height. A camera whose depth is off b
 its stand-off (a stereo matcher's sub-pixel bias, a hand-eye error in z, a plane correction
 made for another mount) reads every layer that much low or high, and the next layer is laid
 with ((h + d) / h)^2 the section. The simulated D405 reads the bare plate 0.029 mm low;
-without `cellctl calibrate plane`, its nominal job's layer 1 was laid 0.11 mm wide (a 4 %
-larger section) where nothing was wrong.
+without `cellctl calibrate plane`, its layer-0 tops stood 0.040 mm below the path, and layer 1
+was asked for a 4 % larger section where nothing was wrong. A camera 0.1 mm off its mount
+laid layer 1 at 5.77 mm for 6 (tests/scenarios/plate-offset.yaml).
 
 Layer 0's slices measure the plate anyway: the substrate line beside each bead, under its
 crest (`top_z_mm - height_mm`), against the plate the path implies (the nozzle's z less the
