@@ -8,11 +8,11 @@ changed, more than most changes to the profiler, so two runs cannot tell two set
 A replay can: its frames, poses, slice geometries and warm starts are the run's.
 
   record DIR [--sensor stereo|model] [--scenario nominal|underfill] [--set KEY=VALUE ...]
-      the reference beads through that camera and `cellctl calibrate beads` on them, as
-      benchmarks/sim_cell_calibrated.py does (DIR/ref, DIR/cal.yaml), then the job with
-      --config cal.yaml, every profile_frame call of the capture pipeline kept with its depth
-      crop (DIR/calls.pkl) and the run database with the truth (DIR/run.sqlite). Under a
-      minute; a few MB.
+      the reference beads through that camera, `cellctl calibrate plane` on their plate and
+      `cellctl calibrate beads` on them, as benchmarks/sim_cell_calibrated.py does (DIR/ref,
+      DIR/plane.yaml, DIR/cal.yaml), then the job with both, every profile_frame call of the
+      capture pipeline kept with its depth crop (DIR/calls.pkl) and the run database with the
+      truth (DIR/run.sqlite). Under a minute; a few MB.
   replay DIR [--variant "profiler.KEY=VALUE,..."] ... [--no-recalibrate]
       each variant (none: the defaults) calibrated again on DIR/ref with its settings (unless
       --no-recalibrate: the run's cal.yaml as it is), then every recorded call profiled again,
@@ -56,11 +56,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 from _common import machine  # noqa: E402
-from sim_cell_calibrated import calibrate_on, overrides, write_references  # noqa: E402
+from sim_cell_calibrated import calibrate_on, level_on, overrides, write_references  # noqa: E402
 
 from cellctl.capture import pipeline as pipeline_module  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
+from cellctl.evaluation.reference_beads import PLATE_FRAME  # noqa: E402
 from cellctl.log import configure_logging  # noqa: E402
 from cellctl.profiler.frame import SliceGeometry, crop_box, profile_frame  # noqa: E402
 from cellctl.profiler.params import ProfilerParams  # noqa: E402
@@ -69,6 +70,8 @@ from cellctl.profiler.slice import fixed_shape  # noqa: E402
 from cellctl.report.data import RunData, load_run  # noqa: E402
 from cellctl.report.summary import LaidSummary, laid_errors, laid_summaries, mean, rms  # noqa: E402
 from cellctl.sim.cell import simulate  # noqa: E402
+
+PLANE = "plane.yaml"  # a recording's camera.plane_correction (session 19 on)
 
 _PAD_PX = 2  # around the slice's crop: profile_frame computes the same box on the crop
 
@@ -141,10 +144,11 @@ def record(out: Path, sensor: str, scenario: str, sets: list[str]) -> int:
     configure_logging("json", "error")
     out.mkdir(parents=True, exist_ok=True)
     base = overrides(sensor, sets)
-    settings = load_settings(None, base)
-    ref = write_references(settings, out / "ref")
-    (out / "calibration.txt").write_text(calibrate_on(ref, out / "cal.yaml", settings))
-    settings = load_settings([default_config_path(), out / "cal.yaml"], base)
+    ref = write_references(load_settings(None, base), out / "ref")
+    level_on(ref.parent / PLATE_FRAME, out / PLANE, base)  # the plate first, as a user does
+    (out / "calibration.txt").write_text(calibrate_on(ref, out / "cal.yaml", load_settings(
+        _configs(out), base)))
+    settings = load_settings(_configs(out, "cal.yaml"), base)
     recorder = _Recorder()
     original = (pipeline_module.profile_frame, pipeline_module.CapturePipeline._measure)
     pipeline_module.profile_frame = recorder.profile
@@ -205,12 +209,19 @@ def _replaced(run_db: Path, run_id: int, calls: list[Call],
         return load_run(db, run_id)
 
 
+def _configs(out: Path, *more: str | Path) -> list[Path]:
+    """The defaults, the recording's plane.yaml (recordings before session 19 have none),
+    then `more` (in `out` unless absolute)."""
+    plane = [out / PLANE] if (out / PLANE).exists() else []
+    return [default_config_path(), *plane, *(out / m for m in more)]
+
+
 def _recording(out: Path) -> tuple[dict[str, Any], list[Call], list[str], ProfilerParams]:
     """A recording's run.json, its calls, the run's --set values and its own profiler
-    settings (the defaults, then its cal.yaml)."""
+    settings (the defaults, its plane.yaml, then its cal.yaml)."""
     what = json.loads((out / "run.json").read_text())
     base = overrides(what["sensor"], what["sets"])
-    own = load_settings([default_config_path(), out / "cal.yaml"], base).profiler
+    own = load_settings(_configs(out, "cal.yaml"), base).profiler
     return what, load_calls(out), base, own
 
 
@@ -227,13 +238,13 @@ def replay(out: Path, variants: list[str], recalibrate: bool) -> int:
     runs = {}
     for v in variants:
         sets = [s for s in v.split(",") if s.strip()]
-        settings = load_settings(None, base + sets)
+        settings = load_settings(_configs(out), base + sets)
         cal = out / "cal.yaml"
         with tempfile.TemporaryDirectory() as tmp:
             if recalibrate:
                 cal = Path(tmp) / "cal.yaml"
                 calibrate_on(out / what["reference"], cal, settings)
-            params = load_settings([default_config_path(), cal], base + sets).profiler
+            params = load_settings(_configs(out, cal), base + sets).profiler
         label = f"{v or '(defaults)'} [{params.shape}, smear_px {params.sensor.smear_px:g}]"
         runs[label] = _scored(out / "run.sqlite", what["run_id"], calls,
                               profile_again(calls, params))
