@@ -7,7 +7,8 @@ did just that once (CI, under load): cancelled while closing a lost session, it 
 reconnecting, and the cell never finished. So cellctl and its fakes bound a wait with
 `asyncio.timeout` (tests/test_aio.py keeps `asyncio.wait_for` out of them), and end tasks with
 `cancel_and_wait`, which cancels again any task that went on after a cancellation: a
-library's own `wait_for` can still lose one.
+library's own `wait_for` can still lose one. `close_writer` is the bounded close of a stream
+that the link, the control socket and the fake robot share.
 """
 
 from __future__ import annotations
@@ -24,6 +25,15 @@ async def wait_set(event: asyncio.Event, timeout_s: float) -> bool:
         async with asyncio.timeout(max(timeout_s, 0.0)):
             await event.wait()
     return event.is_set()
+
+
+async def close_writer(writer: asyncio.StreamWriter, timeout_s: float) -> None:
+    """Close a stream and wait at most `timeout_s` for it to be closed; one already broken,
+    or a peer that never answers, is left closed all the same."""
+    with contextlib.suppress(OSError):  # ConnectionError and TimeoutError are OSErrors
+        writer.close()
+        async with asyncio.timeout(timeout_s):
+            await writer.wait_closed()
 
 
 async def cancel_and_wait(*tasks: asyncio.Future | None, retry_s: float = RETRY_S) -> None:

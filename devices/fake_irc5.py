@@ -16,7 +16,7 @@ import random
 import time
 from dataclasses import dataclass, field
 
-from cellctl.aio import cancel_and_wait
+from cellctl.aio import cancel_and_wait, close_writer
 from cellctl.link.codec import FrameDecoder, encode
 from cellctl.link.motion import MotionEvent, Trajectory
 from cellctl.link.protocol import (
@@ -214,12 +214,7 @@ class _Session:
     async def close(self) -> None:
         if self._rx is not None:
             self._rx.cancel()
-        try:
-            self.writer.close()
-            async with asyncio.timeout(1.0):
-                await self.writer.wait_closed()
-        except (ConnectionError, OSError, TimeoutError):
-            pass
+        await close_writer(self.writer, 1.0)
 
     def _frame(self, msg: Message) -> bytes:
         data = encode(msg, self.seq)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from cellctl.aio import cancel_and_wait, wait_set
+from cellctl.aio import cancel_and_wait, close_writer, wait_set
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,6 +58,26 @@ async def test_cancel_and_wait_drops_the_errors_of_what_it_stops() -> None:
     await asyncio.sleep(0)
     await cancel_and_wait(task)  # no raise, no "exception was never retrieved"
     assert isinstance(task.exception(), OSError)
+
+
+async def test_close_writer_closes_the_stream_the_peer_sees_and_a_broken_one_quietly() -> None:
+    got: asyncio.Queue[bytes] = asyncio.Queue()
+
+    async def peer(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await got.put(await reader.read())  # everything until the close
+        writer.close()
+
+    server = await asyncio.start_server(peer, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    try:
+        _, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"last words")
+        await close_writer(writer, 60.0)  # a bound on a hang, not a timing
+        assert writer.is_closing() and await got.get() == b"last words"
+        await close_writer(writer, 60.0)  # closed already: nothing raised
+    finally:
+        server.close()
+        await server.wait_closed()
 
 
 def test_the_daemon_and_its_fakes_do_not_use_asyncio_wait_for() -> None:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.aio import close_writer
 from cellctl.config.schema import RobotSection
 from cellctl.faults import FaultLog
 from cellctl.link.allow import AllowList
@@ -54,6 +55,7 @@ from cellctl.log import get_logger
 log = get_logger("cellctl.link")
 
 FLOOD_WINDOW_S = 0.5  # max_frame_rate_hz is held over any span this long
+CLOSE_S = 1.0  # a session's socket is closed with this long for the peer to see it
 
 # (seq, pc time read, pc time in the buffer, CPU seconds this thread spent in between)
 Trace = Callable[[int, float, float, float], None]
@@ -211,7 +213,7 @@ class RobotLink:
             self.metrics.refused += 1
             self.faults.raise_fault("LINK_REFUSED", f"connection from {host} (allowed: "
                                     f"{', '.join(self.cfg.allow)})", "connection closed")
-            await _close(writer)
+            await close_writer(writer, CLOSE_S)
             return
         old = self._session
         if old is not None:
@@ -283,7 +285,7 @@ class _Session:
         self._closed = True
         if self._heartbeat is not None:
             self._heartbeat.cancel()
-        await _close(self.writer)
+        await close_writer(self.writer, CLOSE_S)
 
     def _fault(self, code: str, detail: str, action: str = "session closed") -> None:
         self.link.faults.raise_fault(code, f"{detail} (robot {self.host})", action)
@@ -506,19 +508,10 @@ class _Session:
                 return
 
 
-async def _close(writer: asyncio.StreamWriter) -> None:
-    try:
-        writer.close()
-        async with asyncio.timeout(1.0):
-            await writer.wait_closed()
-    except (ConnectionError, OSError, TimeoutError):
-        pass
-
-
 async def _reject(writer: asyncio.StreamWriter, code: RejectCode, reason: str) -> None:
     try:
         writer.write(encode(Reject(int(code), clip_text(reason)), 0))
         await writer.drain()
     except (ConnectionError, OSError):
         pass
-    await _close(writer)
+    await close_writer(writer, CLOSE_S)

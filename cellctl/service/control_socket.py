@@ -22,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cellctl.aio import cancel_and_wait
+from cellctl.aio import cancel_and_wait, close_writer
 from cellctl.log import get_logger
 
 MAX_REQUEST = 64 * 1024  # bytes in one request line
@@ -116,10 +116,7 @@ class ControlSocket:
         except (TimeoutError, ConnectionError, asyncio.IncompleteReadError):
             pass  # the client left, stopped reading, or idled out: drop it
         finally:
-            writer.close()
-            with contextlib.suppress(OSError, TimeoutError):
-                async with asyncio.timeout(self.write_timeout_s):
-                    await writer.wait_closed()
+            await close_writer(writer, self.write_timeout_s)
             self._clients.discard(task)  # only now: close() waits for this task to end
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

@@ -210,9 +210,6 @@ class CellPeers:
 
 # --- the cell's side -------------------------------------------------------------------------
 
-_LOOP: list[asyncio.AbstractEventLoop] = []  # the cell's running loop, once it runs
-
-
 def _write_stacks(signum: int, frame: Any) -> None:
     """Every thread's stack on stderr: the daemon's side asks on a hang (SIGUSR1). A Python
     handler, run by the main thread between bytecodes (a blocking call returns EINTR for it),
@@ -225,9 +222,12 @@ def _write_stacks(signum: int, frame: Any) -> None:
     for ident, top in sys._current_frames().items():
         out.append(f"thread {names.get(ident, ident)}:")
         out.extend(line.rstrip("\n") for line in traceback.format_stack(top))
-    # a hang in the loop shows its thread idle in select: what each task awaits is the news
-    loop = _LOOP[0] if _LOOP else None
-    tasks = asyncio.all_tasks(loop) if loop is not None and not loop.is_closed() else set()
+    # a hang in the loop shows its thread idle in select: what each task awaits is the news.
+    # The handler runs in the loop's own thread, between bytecodes, so the loop is running.
+    try:
+        tasks = asyncio.all_tasks()
+    except RuntimeError:  # before the loop starts, or after it ends
+        tasks = set()
     out.append(f"the cell's asyncio tasks ({len(tasks)}), each where it waits:")
     for task in sorted(tasks, key=lambda t: t.get_name()):
         out.append(f"task {task.get_name()}:")
@@ -275,7 +275,6 @@ async def _beat(status: CellStatus) -> None:
 
 async def _cell(ctl: Connection, frames: Connection, status: CellStatus, settings: Settings,
                 scenario: str, time_scale: float, ring: FrameRing) -> None:
-    _LOOP[:] = [asyncio.get_running_loop()]  # for _write_stacks
     beat = asyncio.create_task(_beat(status), name="beat")
     try:
         await _run(ctl, frames, status, settings, scenario, time_scale, ring)
