@@ -44,7 +44,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 from _common import check, machine, summary  # noqa: E402
 
-from cellctl.cli import main as cli_main  # noqa: E402
+from cellctl.commands.calibrate import calibrate_plane  # noqa: E402
 from cellctl.commands.calibrate_beads import calibrate_beads  # noqa: E402
 from cellctl.config import load_settings  # noqa: E402
 from cellctl.config.loader import default_config_path  # noqa: E402
@@ -109,13 +109,12 @@ def calibrate_on(reference: Path, cal: Path, settings) -> str:
     return printed.getvalue()
 
 
-def level_on(plate: Path, out: Path, sets: list[str]) -> float:
-    """`cellctl calibrate plane PLATE --out OUT` with these --set values; the offset it found
-    (mm, through no correction)."""
+def level_on(plate: Path, out: Path, settings) -> float:
+    """`cellctl calibrate plane PLATE --out OUT` through these settings; the offset it found
+    (mm, through the settings' correction)."""
     printed = io.StringIO()
-    argv = ["calibrate", "plane", str(plate), "--out", str(out)]
     with contextlib.redirect_stdout(printed):
-        rc = cli_main(argv + [a for v in sets for a in ("--set", v)])
+        rc = calibrate_plane(plate, settings, out=out)
     found = re.search(r"offset ([-+0-9.]+) mm", printed.getvalue())
     if rc != 0 or found is None:
         raise SystemExit(f"cellctl calibrate plane failed: exit {rc}\n{printed.getvalue()}")
@@ -129,7 +128,7 @@ def calibrate(sensor: str, tmp: Path, sets: tuple[str, ...] = (), label: str = "
     settings = load_settings(None, overrides(sensor, sets))
     reference = write_references(settings, tmp / f"ref-{sensor}{label}")
     plane = tmp / f"plane-{sensor}{label}.yaml"
-    offset = level_on(reference.parent / PLATE_FRAME, plane, overrides(sensor, sets))
+    offset = level_on(reference.parent / PLATE_FRAME, plane, settings)
     cal = tmp / f"cal-{sensor}{label}.yaml"
     calibrate_on(reference, cal, load_settings([default_config_path(), plane],
                                                overrides(sensor, sets)))

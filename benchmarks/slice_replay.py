@@ -144,8 +144,9 @@ def record(out: Path, sensor: str, scenario: str, sets: list[str]) -> int:
     configure_logging("json", "error")
     out.mkdir(parents=True, exist_ok=True)
     base = overrides(sensor, sets)
-    ref = write_references(load_settings(None, base), out / "ref")
-    level_on(ref.parent / PLATE_FRAME, out / PLANE, base)  # the plate first, as a user does
+    bare = load_settings(None, base)  # no calibration yet
+    ref = write_references(bare, out / "ref")
+    level_on(ref.parent / PLATE_FRAME, out / PLANE, bare)  # the plate first, as a user does
     (out / "calibration.txt").write_text(calibrate_on(ref, out / "cal.yaml", load_settings(
         _configs(out), base)))
     settings = load_settings(_configs(out, "cal.yaml"), base)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -17,6 +18,8 @@ from cellctl.commands.fragment import write_fragment
 from cellctl.config import Settings
 from cellctl.inputs import InputError, load_frame
 from cellctl.profiler.frame import deproject
+
+THRESHOLD_MM = 0.5  # the largest distance of a substrate point from the plane, by default
 
 
 def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
@@ -30,8 +33,9 @@ def register(sub: argparse._SubParsersAction, parent: argparse.ArgumentParser) -
         "configuration fragment). Exit 1 if no plane is found, 2 if the frame cannot be read "
         "or the fragment cannot be written.")
     plane.add_argument("frame", metavar="FRAME.npz", help="a depth frame of bare substrate")
-    plane.add_argument("--threshold-mm", type=_positive_float, default=0.5, metavar="MM",
-                       help="largest distance of a substrate point from the plane (default 0.5)")
+    plane.add_argument("--threshold-mm", type=_positive_float, default=THRESHOLD_MM,
+                       metavar="MM", help="largest distance of a substrate point from the "
+                       f"plane (default {THRESHOLD_MM:g})")
     plane.add_argument("--out", metavar="PLANE.yaml",
                        help="also write the correction as a configuration fragment, to apply "
                        "with --config (written only if a plane was found)")
@@ -69,34 +73,41 @@ def _positive_float(text: str) -> float:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    return calibrate_plane(args.frame, settings, args.threshold_mm, args.out)
+
+
+def calibrate_plane(frame_path: str | Path, settings: Settings,
+                    threshold_mm: float = THRESHOLD_MM, out: str | Path | None = None) -> int:
+    """`cellctl calibrate plane`: the fit and the correction printed (and with `out`, written
+    as a fragment); exit 0, 1 if no plane is found, 2 if the frame cannot be read or `out`
+    cannot be written."""
     from cellctl.calibration import fit_substrate_plane  # pulls in Open3D only when used
 
     try:
-        frame = load_frame(args.frame)
+        frame = load_frame(frame_path)
     except InputError as exc:
         print(f"cellctl: {exc}", file=sys.stderr)
         return 2
     current = np.asarray(settings.camera.plane_correction, dtype=np.float64)
     points = _to_world(deproject(frame.depth_m, frame.K), current @ frame.T_world_camera)
     try:
-        fit = fit_substrate_plane(points, distance_threshold_m=args.threshold_mm / 1000.0)
+        fit = fit_substrate_plane(points, distance_threshold_m=threshold_mm / 1000.0)
     except ValueError as exc:
-        print(f"cellctl: {args.frame}: {exc}", file=sys.stderr)
+        print(f"cellctl: {frame_path}: {exc}", file=sys.stderr)
         return 1
-    print(f"# {args.frame}: substrate plane from {fit.points} points")
-    print(f"#   inliers {fit.inlier_fraction:.1%} within {args.threshold_mm:g} mm, "
+    found = f"tilt {fit.tilt_deg:.4f} deg, offset {round(fit.offset_mm, 4) + 0.0:+.4f} mm"
+    print(f"# {frame_path}: substrate plane from {fit.points} points")
+    print(f"#   inliers {fit.inlier_fraction:.1%} within {threshold_mm:g} mm, "
           f"rms {fit.rms_mm:.3f} mm")
-    print(f"#   tilt {fit.tilt_deg:.4f} deg, offset {round(fit.offset_mm, 4) + 0.0:+.4f} mm "
-          "(through the current plane_correction)")
+    print(f"#   {found} (through the current plane_correction)")
     block = correction_yaml(fit.correction @ current)
-    if args.out is None:
+    if out is None:
         print("# paste into the cell configuration (replaces the current value):")
-        print(block)
-        return 0
     print(block)
-    return write_fragment(args.out, (
-        f"# cellctl calibrate plane {args.frame}: tilt {fit.tilt_deg:.4f} deg, offset "
-        f"{round(fit.offset_mm, 4) + 0.0:+.4f} mm through the correction it replaces\n"
+    if out is None:
+        return 0
+    return write_fragment(out, (
+        f"# cellctl calibrate plane {frame_path}: {found} through the correction it replaces\n"
         "# apply with --config (after the cell's configuration)\n" + block + "\n"),
         "calibrate plane")
 

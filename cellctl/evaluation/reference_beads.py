@@ -98,25 +98,14 @@ def render_reference(camera: CameraSection, bead: ReferenceCase,
     `sensor`: the camera's frame sensor, made once for many beads (a stereo pair's texture
     and matcher take a while to build)."""
     rng = np.random.default_rng(bead.seed)
-    x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))
-    reach = footprint_margin_mm(camera)
-    hm = HeightMap.empty((x0 - reach, x0 + reach), (y0 - reach, y0 + reach), RASTER_MM)
+    hm, (x0, y0), reach = _patch(camera, rng)
     path = np.array([[x0, y0 - reach], [x0, y0 + reach]])
     base = 0.0
     if bead.below is not None:
         deposit_bead(hm, path, 0.0, 2.0 * reach, 0.0, bead.below[0], bead.below[1], SHAPE)
         base = bead.below[1]
     deposit_bead(hm, path, 0.0, 2.0 * reach, base, bead.width_mm, bead.height_mm, SHAPE)
-    T = CameraMount(camera).uncorrected(np.array([x0, y0, base + STAND_OFF_MM]), TOOL_DOWN)
-    sensor = sensor or frame_sensor_for(camera)
-    return sensor.frame(hm, T @ _as_built(camera), rng), T, sensor.depth_scale_m
-
-
-def _as_built(camera: CameraSection) -> np.ndarray:
-    """The camera as it really sits against camera.mount (camera.fake.mount_error_*): the
-    frames are taken from there, and carry the mount the cell believes, as the cell's own
-    camera does (devices/fake_camera.py)."""
-    return tool_camera_transform(camera.fake.mount_error_mm, camera.fake.mount_error_deg)
+    return _seen(camera, hm, np.array([x0, y0, base + STAND_OFF_MM]), rng, sensor)
 
 
 def render_plate(camera: CameraSection, seed: int = PLATE_SEED,
@@ -124,12 +113,29 @@ def render_plate(camera: CameraSection, seed: int = PLATE_SEED,
     """(depth uint16, T_world_camera, depth scale) of the bare plate, the tool at the print
     height pointing down: the frame `cellctl calibrate plane` levels the camera on."""
     rng = np.random.default_rng(seed)
+    hm, (x0, y0), _ = _patch(camera, rng)
+    return _seen(camera, hm, np.array([x0, y0, STAND_OFF_MM]), rng, sensor)
+
+
+def _patch(camera: CameraSection, rng: np.random.Generator
+           ) -> tuple[HeightMap, tuple[float, float], float]:
+    """An empty patch of the plate somewhere on it, wide enough for the camera's footprint:
+    (its height map, its centre, its half-width in mm)."""
     x0, y0 = (float(v) for v in rng.uniform(-40.0, 40.0, 2))
     reach = footprint_margin_mm(camera)
     hm = HeightMap.empty((x0 - reach, x0 + reach), (y0 - reach, y0 + reach), RASTER_MM)
-    T = CameraMount(camera).uncorrected(np.array([x0, y0, STAND_OFF_MM]), TOOL_DOWN)
+    return hm, (x0, y0), reach
+
+
+def _seen(camera: CameraSection, hm: HeightMap, tool_mm: np.ndarray, rng: np.random.Generator,
+          sensor: FrameSensor | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The frame of `hm` with the tool at `tool_mm` pointing down. It is taken from where the
+    camera really sits (camera.fake.mount_error_*) and carries the mount the cell believes, as
+    the cell's own camera does (devices/fake_camera.py)."""
+    T = CameraMount(camera).uncorrected(tool_mm, TOOL_DOWN)
+    as_built = tool_camera_transform(camera.fake.mount_error_mm, camera.fake.mount_error_deg)
     sensor = sensor or frame_sensor_for(camera)
-    return sensor.frame(hm, T @ _as_built(camera), rng), T, sensor.depth_scale_m
+    return sensor.frame(hm, T @ as_built, rng), T, sensor.depth_scale_m
 
 
 def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: str | Path
@@ -140,14 +146,16 @@ def write_reference(camera: CameraSection, beads: list[ReferenceCase], out_dir: 
     out.mkdir(parents=True, exist_ok=True)
     entries = []
     sensor, K = frame_sensor_for(camera), fake_intrinsics(camera)
-    depth, T, scale = render_plate(camera, sensor=sensor)
-    write_frame_npz(out / PLATE_FRAME, depth, K, T, depth_scale=scale,
-                    travel_dir=np.array([0.0, 1.0]))
-    for i, bead in enumerate(beads, 1):
-        depth, T, scale = render_reference(camera, bead, sensor)
-        name = f"bead{i:02d}.npz"
+
+    def save(name: str, frame: tuple[np.ndarray, np.ndarray, float]) -> None:
+        depth, T, scale = frame
         write_frame_npz(out / name, depth, K, T, depth_scale=scale,
                         travel_dir=np.array([0.0, 1.0]))
+
+    save(PLATE_FRAME, render_plate(camera, sensor=sensor))
+    for i, bead in enumerate(beads, 1):
+        name = f"bead{i:02d}.npz"
+        save(name, render_reference(camera, bead, sensor))
         entry = {"frame": name, "width_mm": bead.width_mm, "height_mm": bead.height_mm}
         if bead.below is None:  # a wall's top bead cannot be weighed alone
             entry["area_mm2"] = round(bead.area_mm2, 3)
